@@ -5,6 +5,11 @@ allowed) while a CPU hog spins on every other core, then prints the daemon's tic
 reading-to-command latency and weights publish-to-use delay (p50/p99/max) and the learner's
 sweeps/s, and writes them to OUT/realtime.json.
 
+Beside it, the machine's own floor: a probe process at a SCHED_FIFO priority above the
+daemon's that only sleeps to each period's deadline and records how late it wakes, and the
+share of CPU time the hypervisor stole (/proc/stat). A daemon can be no more punctual than
+that probe; on a shared VM the probe's p99 is often above the targets by itself.
+
     .venv/bin/python bench/realtime.py --ticks 10000 --out bench-out/realtime
 """
 
@@ -12,16 +17,57 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
+import time
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
+import numpy as np
+
 PERIOD_S = 0.3
+PROBE_PRIORITY = 50
+"""Above the daemon's and the plant's SCHED_FIFO priority (20 by default): nothing of ours
+delays the probe, so its lateness is the kernel's and the hypervisor's."""
 
 
 def hog() -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def wake_probe(period: float, stop: Event, out: Path) -> None:
+    """Sleep to each deadline until `stop`; write each wake-up's lateness (s) to `out`."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBE_PRIORITY))
+    except (AttributeError, PermissionError) as exc:
+        print(f"wake probe at normal priority: {exc}", file=sys.stderr)
+    lateness = []
+    deadline = time.monotonic() + period
+    while not stop.is_set():
+        time.sleep(max(0.0, deadline - time.monotonic()))
+        lateness.append(time.monotonic() - deadline)
+        deadline += period
+    out.write_text(json.dumps(lateness))
+
+
+def cpu_times() -> list[int]:
+    """The aggregate `cpu` line of /proc/stat (user … steal …), or [] off Linux."""
+    try:
+        return [int(f) for f in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+    except OSError:
+        return []
+
+
+def percentiles(seconds: list[float]) -> dict[str, float | int]:
+    a = np.asarray(seconds) * 1e3
+    return {
+        "n": a.size,
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
 
 
 def main() -> None:
@@ -32,18 +78,29 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     minutes = args.ticks * PERIOD_S / 60.0
+    period_ms = PERIOD_S / args.time_scale * 1e3
+    args.out.mkdir(parents=True, exist_ok=True)
+    probe_file = args.out / "wake_probe.json"
+    stop = multiprocessing.Event()
+    probe = multiprocessing.Process(target=wake_probe, args=(period_ms / 1e3, stop, probe_file))
     hogs = [hog() for _ in range(args.hogs)]
+    before = cpu_times()
     try:
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
         argv += ["--time-scale", str(args.time_scale), "--sim-minutes", f"{minutes:.4f}"]
-        subprocess.run([*argv, "--out", str(args.out)], check=True)
+        demo = subprocess.Popen([*argv, "--out", str(args.out)])
+        probe.start()
+        if demo.wait() != 0:
+            raise SystemExit(f"sonqld demo failed ({demo.returncode}): see {args.out}")
     finally:
+        stop.set()
+        probe.join(timeout=5.0)
         for h in hogs:
             h.kill()
             h.wait()
+    spent = [b - a for a, b in zip(before, cpu_times(), strict=False)]
     summary = json.loads((args.out / "summary.json").read_text())
     rt = summary["realtime"]
-    period_ms = PERIOD_S / args.time_scale * 1e3
     result = {
         "ticks": rt["tick_lateness"]["n"],
         "time_scale": args.time_scale,
@@ -52,15 +109,20 @@ def main() -> None:
         "realtime": rt,
         "learner_sweeps_per_s": {d: s["sweeps_per_s"] for d, s in summary["learner"].items()},
         "wall_seconds": summary["wall_seconds"],
+        "wake_probe": percentiles(json.loads(probe_file.read_text())),
+        "steal_percent": 100.0 * spent[7] / sum(spent) if len(spent) > 7 else None,
     }
     (args.out / "realtime.json").write_text(json.dumps(result, indent=2))
     print(
         f"{result['ticks']} ticks, period {period_ms:.1f} ms, {args.hogs} hog(s), {rt['realtime']}"
     )
-    for name in ("tick_lateness", "reading_to_command", "weights_publish_to_use"):
-        f = rt[name]
+    names = ("tick_lateness", "reading_to_command", "weights_publish_to_use")
+    rows = {name: rt[name] for name in names} | {"wake probe (the floor)": result["wake_probe"]}
+    for name, f in rows.items():
         cells = "  ".join(f"{p} {f[p + '_ms']:.3f} ms" for p in ("p50", "p99", "max"))
         print(f"{name:24s} {cells}")
+    if result["steal_percent"] is not None:
+        print(f"steal: {result['steal_percent']:.1f} % of the CPU time during the run")
     print(f"learner sweeps/s (last stats): {result['learner_sweeps_per_s']}")
 
 
