@@ -34,7 +34,10 @@ def stack() -> Iterator[ExitStack]:
 def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every_sample(
     tmp_path: Path, stack: ExitStack
 ) -> None:
-    rig = Rig(stack, tmp_path)
+    # At 5x the daemon's 1024-sample cache holds about a minute: the learner is down for 3 s
+    # plus its restart (Python and torch: 7-16 s on two loaded cores), which at 20x (15 s of
+    # cache) overflowed it, so the oldest samples were gone before the learner came back.
+    rig = Rig(stack, tmp_path, time_scale=5.0)
     seen = rig.seen
     learner = rig.start("learner")
     rig.start("daemon")
@@ -51,7 +54,7 @@ def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every
     learner.wait(5)
     killed_at = time.monotonic()
     before = seen.last("telemetry").weights_version
-    time.sleep(3.0)  # ≈ 200 samples published while the learner is down (backlog: 1024)
+    time.sleep(3.0)  # ≈ 50 samples published, plus ≈ 17 per second of restart (backlog: 1024)
     rig.start("learner")
     restored = rig.log("learner").split("restored ", 1)[1].splitlines()[0]
     assert "from ckpt-" in restored
@@ -74,8 +77,8 @@ def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every
     assert stats.samples_missed == 0
     assert stats.samples_received >= seen.last("samples").seq - 3 - first_seq
     # The daemon ticked on through the kill, on the last weights, and took the new ones. Its
-    # clock acts on the newest reading, so at 20× on two busy cores (a reading every 15 ms) a
-    # late tick may skip one; a reading two sample times late is a stale tick, the plant's delay.
+    # clock acts on the newest reading, so on two busy cores a late tick may skip one; a
+    # reading two sample times late is a stale tick, the plant's delay.
     ticks = [t.tick for t in after]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a tick was missed"
     acted = {t.stamp for t in after if t.mode != "stale_sensor"}

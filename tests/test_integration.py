@@ -159,10 +159,18 @@ def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blin
     t = telemetry.get(timeout=WAIT_S)
     while t.learner_alive:
         t = telemetry.get(timeout=WAIT_S)
-    for _ in range(10):  # it keeps acting on the last good weights, and says so
+    acted = 0
+    while acted < 10:  # it keeps acting on the last good weights, and says so
         t = telemetry.get(timeout=WAIT_S)
+        if t.mode == "stale_sensor":
+            # The plant's own delay, not the learner's exit: on loaded shared cores at 20x its
+            # frames come more than two sample times (30 ms) apart now and then, and the spec
+            # makes that a stale tick.
+            assert "no valid sensor reading" in t.reason
+            continue
         assert (t.mode, t.weights_version, t.learner_alive) == ("learning", 1, False)
         assert "no learner" in t.reason
+        acted += 1
 
     plant.send_signal(signal.SIGTERM)
     plant.wait(WAIT_S)
