@@ -59,12 +59,6 @@ class SONQLConfig(BaseModel):
         "[reward_low, reward_high] / (1 - γ): a target outside it is extrapolation error of "
         "the max over actions, and feeding it back makes Q and the weights grow without bound",
     )
-    freeze_targets: bool = Field(
-        default=False,
-        description="compute the TD targets with the weights as they were when the newest sample "
-        "arrived and hold them over every sweep until the next one: extra sweeps between two "
-        "samples then fit fixed targets instead of chasing targets they move themselves",
-    )
 
     @model_validator(mode="after")
     def _ranges_are_consistent(self) -> Self:

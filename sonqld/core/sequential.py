@@ -73,7 +73,6 @@ def _best_next(weights, t, next_input, scaled_actions, activations, base):  # ty
 def _sweep_one(  # type: ignore[no-untyped-def]
     t,
     weights,
-    target_weights,
     inputs,
     next_inputs,
     reward,
@@ -90,16 +89,13 @@ def _sweep_one(  # type: ignore[no-untyped-def]
     xs,
     bases,
 ):
-    """Learner t's sweep over samples order[t, :sizes[t]] (see `sequential_sweep`).
-
-    The targets come from `target_weights`: `weights` itself, or a frozen copy of them.
-    """
+    """Learner t's sweep over samples order[t, :sizes[t]] (see `sequential_sweep`)."""
     n_layers = len(weights)
     x = xs[t]
     base = bases[t]
     for j in range(sizes[t]):
         n = order[t, j]
-        best = _best_next(target_weights, t, next_inputs[t, n], scaled_actions, activations, base)
+        best = _best_next(weights, t, next_inputs[t, n], scaled_actions, activations, base)
         target = min(max(reward[t, n] + gamma * best * live[t, n], clip[0]), clip[1])
         x[:] = inputs[t, n]
         error = _forward(weights, t, x, activations) - target
@@ -123,25 +119,25 @@ def _sweep_one(  # type: ignore[no-untyped-def]
 
 @njit(cache=True)
 def _serial(  # type: ignore[no-untyped-def]
-    weights, targets, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma,
-    clip, td, a, d, xs, b,
+    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+    td, a, d, xs, b,
 ):  # fmt: skip
     for t in range(inputs.shape[0]):
         _sweep_one(
-            t, weights, targets, inputs, next_inputs, reward, live, order, sizes, acts, alpha,
-            gamma, clip, td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+            td, a, d, xs, b,
         )  # fmt: skip
 
 
 @njit(parallel=True, cache=True)
 def _parallel(  # type: ignore[no-untyped-def]
-    weights, targets, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma,
-    clip, td, a, d, xs, b,
+    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+    td, a, d, xs, b,
 ):  # fmt: skip
     for t in prange(inputs.shape[0]):
         _sweep_one(
-            t, weights, targets, inputs, next_inputs, reward, live, order, sizes, acts, alpha,
-            gamma, clip, td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+            td, a, d, xs, b,
         )  # fmt: skip
 
 
@@ -159,15 +155,13 @@ def sequential_sweep(
     td: F32,
     parallel: bool = False,
     target_range: tuple[float, float] = (-np.inf, np.inf),
-    target_weights: tuple[F32, ...] | None = None,
 ) -> None:
     """One sequential sweep for every learner t, visiting samples order[t, :sizes[t]].
 
     weights: the augmented layers (T, in + 1, out), updated in place. inputs (T, N, S + 2) =
     [s, a, 1]; next_inputs (T, N, S + 1) = [s', 1]. Writes each sample's TD error (Q − y,
     before its step) into td (T, N). `parallel` runs the learners on numba's thread pool.
-    Each target y is clipped to `target_range` (see `SONQLConfig.clip_targets`) and computed
-    with `target_weights` if given (see `SONQLConfig.freeze_targets`), else with `weights`.
+    Each target y is clipped to `target_range` (see `SONQLConfig.clip_targets`).
     """
     n_nets = inputs.shape[0]
     activations = tuple(np.empty((n_nets, w.shape[2]), np.float32) for w in weights)
@@ -175,14 +169,13 @@ def sequential_sweep(
     xs = np.empty((n_nets, inputs.shape[2]), np.float32)
     bases = np.empty((n_nets, weights[0].shape[2]), np.float32)
     kernel = _parallel if parallel and n_nets > 1 else _serial
-    targets = weights if target_weights is None else target_weights
     # Units that die (weights decaying towards 0) make products underflow: each one then costs
     # a microcode assist of ~100 cycles, which slowed sweeps 2-5x in long runs. Flush-to-zero
     # for the kernel only (this thread's FP mode, restored after; 0.2 µs).
     flushes = torch.set_flush_denormal(True)
     try:
         kernel(
-            weights, targets, inputs, next_inputs, reward, live, order, sizes, scaled_actions,
+            weights, inputs, next_inputs, reward, live, order, sizes, scaled_actions,
             np.float32(alpha), np.float32(gamma),
             (np.float32(target_range[0]), np.float32(target_range[1])),
             td, activations, deltas, xs, bases,

@@ -57,8 +57,6 @@ class SONQL:
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
-        self._frozen: tuple[tuple[int, ...], list[torch.Tensor]] | None = None
-        """For `freeze_targets`: (which database state and weights, a copy of the weights)."""
         self.iterations = 0
         self.updates = np.zeros(n_nets, np.int64)
         """Per learner: samples back-propagated so far (the paper's "NN updates")."""
@@ -118,15 +116,6 @@ class SONQL:
             return unaugment(self.weights)
         correction = 1.0 - beta**self.iterations
         return unaugment([w / correction for w in self.average])
-
-    def target_weights(self) -> list[torch.Tensor]:
-        """The weights the TD targets are computed with (see `SONQLConfig.freeze_targets`)."""
-        if not self.config.freeze_targets:
-            return self.weights
-        key = (id(self.db), self.db.changes, id(self.weights[0]))
-        if self._frozen is None or self._frozen[0] != key:
-            self._frozen = (key, [w.clone() for w in self.weights])
-        return self._frozen[1]
 
     def online_layers(self) -> Layers:
         """The weights as the last update left them."""
@@ -188,7 +177,6 @@ class SONQL:
             td,
             parallel=self.n_nets > 1,
             target_range=self.config.target_range,
-            target_weights=tuple(w.numpy() for w in self.target_weights()),
         )
         return td, valid
 
@@ -208,8 +196,7 @@ class SONQL:
         """
         c = self.config
         with torch.no_grad():
-            targets = self.target_weights()
-            best_next = q_all_actions(targets, next_inputs, self.scaled_actions).amax(dim=2)
+            best_next = q_all_actions(self.weights, next_inputs, self.scaled_actions).amax(dim=2)
             target = (reward + c.gamma * best_next * live).clamp_(*c.target_range)
             activations = forward_augmented(self.weights, inputs)
             td = activations.pop()[..., 0] - target
