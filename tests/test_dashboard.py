@@ -534,7 +534,8 @@ def test_web_viewer_renders_the_dashboard_in_chromium(tmp_path: Path) -> None:
             page = wait_for_page(devtools, browser)
             cdp = Cdp(page)
             try:
-                png, counts = screenshot_when_settled(cdp)
+                for_docs = os.environ.get("SONQLD_DOCS_SCREENSHOT") == "1"
+                png, counts = screenshot_when_settled(cdp, for_docs)
             finally:
                 cdp.close()
         finally:
@@ -543,7 +544,7 @@ def test_web_viewer_renders_the_dashboard_in_chromium(tmp_path: Path) -> None:
         blue, red, yellow = counts
         assert blue > 50 and red > 50, f"no state→action map on screen: {counts}"
         assert yellow > 50, f"no vehicle on screen: {counts}"
-        if os.environ.get("SONQLD_DOCS_SCREENSHOT") == "1":
+        if for_docs:
             DOCS_IMG.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(tmp_path / "dashboard.png", DOCS_IMG)
         stop(bridge, signal.SIGINT)
@@ -551,10 +552,11 @@ def test_web_viewer_renders_the_dashboard_in_chromium(tmp_path: Path) -> None:
             assert s.connect_ex(("127.0.0.1", web)) != 0
 
 
-def screenshot_when_settled(cdp: Cdp) -> tuple[bytes, tuple[int, int, int]]:
-    """Screenshot until the map and the vehicle show and successive shots differ in under
-    0.5 % of pixels (the top bar's latency readout and the time bar keep ticking). A software
-    rendered shot of this page takes ≈10 s on two cores, which sets the pace."""
+def screenshot_when_settled(cdp: Cdp, settle: bool) -> tuple[bytes, tuple[int, int, int]]:
+    """Screenshot until the map and the vehicle show; with `settle` (the docs' picture), also
+    until successive shots differ in under 0.5 % of pixels (the top bar's latency readout and
+    the time bar keep ticking). A software rendered shot of this page takes ≈10 s on two
+    cores, which sets the pace; waiting to settle ran to the 150 s deadline in CI."""
     from PIL import Image
 
     png, counts, previous = b"", (0, 0, 0), None
@@ -565,7 +567,8 @@ def screenshot_when_settled(cdp: Cdp) -> tuple[bytes, tuple[int, int, int]]:
         counts = coolwarm_ends(png)
         shot = np.asarray(Image.open(BytesIO(png)).convert("RGB"))
         settled = previous is not None and previous.shape == shot.shape
-        if min(counts) > 50 and settled and (shot != previous).any(axis=-1).mean() < 0.005:
+        steady = settled and (shot != previous).any(axis=-1).mean() < 0.005
+        if min(counts) > 50 and (steady or not settle):
             break
         previous = shot
     return png, counts
