@@ -25,7 +25,7 @@ import time
 from multiprocessing.synchronize import Event
 from pathlib import Path
 
-import numpy as np
+from sonqld.daemon import percentiles
 
 PERIOD_S = 0.3
 PROBE_PRIORITY = 50
@@ -58,16 +58,6 @@ def cpu_times() -> list[int]:
         return [int(f) for f in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
     except OSError:
         return []
-
-
-def percentiles(seconds: list[float]) -> dict[str, float | int]:
-    a = np.asarray(seconds) * 1e3
-    return {
-        "n": a.size,
-        "p50_ms": float(np.percentile(a, 50)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "max_ms": float(a.max()),
-    }
 
 
 def main() -> None:

@@ -40,7 +40,7 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -101,6 +101,19 @@ def apply_realtime(rt: RealtimeConfig) -> tuple[bool, str]:
     return True, note
 
 
+def percentiles(seconds: Collection[float]) -> dict[str, float | int]:
+    """Count, p50, p99 and max in ms: the form every real-time figure is reported in."""
+    if not seconds:
+        return {"n": 0}
+    a = np.fromiter(seconds, float, len(seconds)) * 1e3
+    return {
+        "n": len(seconds),
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
+
+
 RECENT_TICKS = 10_000
 """Ticks the figures cover unless `--metrics FILE` asks for all: a service's memory stays flat."""
 
@@ -126,21 +139,10 @@ class Metrics:
         self.weights_delay = deque(maxlen=self.keep)
 
     def summary(self) -> dict[str, object]:
-        def pct(v: deque[float]) -> dict[str, float | int]:
-            if not v:
-                return {"n": 0}
-            a = np.fromiter(v, float, len(v)) * 1e3
-            return {
-                "n": len(v),
-                "p50_ms": float(np.percentile(a, 50)),
-                "p99_ms": float(np.percentile(a, 99)),
-                "max_ms": float(a.max()),
-            }
-
         return {
-            "tick_lateness": pct(self.lateness),
-            "reading_to_command": pct(self.latency),
-            "weights_publish_to_use": pct(self.weights_delay),
+            "tick_lateness": percentiles(self.lateness),
+            "reading_to_command": percentiles(self.latency),
+            "weights_publish_to_use": percentiles(self.weights_delay),
             "stale_ticks": self.stale_ticks,
             "realtime": self.realtime,
         }
