@@ -18,7 +18,9 @@ from __future__ import annotations
 import itertools
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,10 +89,19 @@ class _Learnt:
 
 @dataclass(frozen=True)
 class Decision:
-    """What one tick sends: the command and, per learnt DOF, its telemetry."""
+    """What one tick sends: the command and, per learnt DOF, its telemetry.
+
+    The telemetry is built on first use, so that the daemon sends the command before paying
+    for it (pydantic models: ≈ 0.1 ms a tick, off the reading-to-command path). Nothing it
+    reads changes between the tick and that use: the loop's thread does both.
+    """
 
     command: VelocityCommand
-    telemetry: dict[Dof, Telemetry]
+    build_telemetry: Callable[[], dict[Dof, Telemetry]] = field(repr=False)
+
+    @cached_property
+    def telemetry(self) -> dict[Dof, Telemetry]:
+        return self.build_telemetry()
 
 
 class Controller:
@@ -198,24 +209,29 @@ class Controller:
         guarded = self._wall_guard(executed)
         for dof, slot in self.learnt.items():
             slot.proposed, slot.executed = proposed[dof], executed[dof]
-        telemetry = {
-            dof: self._telemetry(
-                slot, lateness, *self._mode(dof, slot, guarded), self.reading.stamp
-            )
-            for dof, slot in self.learnt.items()
-        }
-        return Decision(self._command(executed, self.reading.stamp), telemetry)
+        tick, stamp = self.tick, self.reading.stamp
+        modes = {dof: self._mode(dof, slot, guarded) for dof, slot in self.learnt.items()}
+        return Decision(
+            self._command(executed, stamp),
+            lambda: {
+                dof: self._telemetry(slot, tick, lateness, *modes[dof], stamp)
+                for dof, slot in self.learnt.items()
+            },
+        )
 
     def stale(self, stamp: float, lateness: float, reason: str) -> Decision:
         """No valid reading for too long: stop, forget the transition, say why."""
         self.stale_reason = reason
         for slot in self.learnt.values():
             slot.state = slot.proposed = slot.executed = None
-        telemetry = {
-            dof: self._telemetry(slot, lateness, "stale_sensor", reason, stamp)
-            for dof, slot in self.learnt.items()
-        }
-        return Decision(self._command(dict.fromkeys(Dof, 0.0), stamp), telemetry)
+        tick = self.tick
+        return Decision(
+            self._command(dict.fromkeys(Dof, 0.0), stamp),
+            lambda: {
+                dof: self._telemetry(slot, tick, lateness, "stale_sensor", reason, stamp)
+                for dof, slot in self.learnt.items()
+            },
+        )
 
     # -- behaviours ----------------------------------------------------------------------
 
@@ -262,9 +278,7 @@ class Controller:
         cmd = VelocityCommand(
             seq=self.command_seq,
             stamp=stamp,
-            setpoints={
-                d.value: float(np.clip(v, -limits[d], limits[d])) for d, v in setpoints.items()
-            },
+            setpoints={d.value: min(max(v, -limits[d]), limits[d]) for d, v in setpoints.items()},
             ttl=self.cfg.daemon.command_ttl * self.cfg.sample_time,
             source=self.cfg.behavior,
         )
@@ -275,13 +289,14 @@ class Controller:
     def _telemetry(
         self,
         slot: _Learnt,
+        tick: int,
         lateness: float,
         mode: str,
         reason: str,
         stamp: float,
     ) -> Telemetry:
         return Telemetry(
-            tick=self.tick,
+            tick=tick,
             stamp=stamp,
             state=list(slot.state) if slot.state is not None else [],
             proposed_action=slot.proposed,

@@ -33,9 +33,10 @@ def network_inputs(
     """Pair each state (..., S) with every action (A,): returns (..., A, S + 1)."""
     s = np.asarray(scaled_state, dtype=np.float32)
     a = np.asarray(scaled_actions, dtype=np.float32)
-    s_rep = np.broadcast_to(s[..., None, :], (*s.shape[:-1], a.size, s.shape[-1]))
-    a_rep = np.broadcast_to(a[:, None], (*s.shape[:-1], a.size, 1))
-    return np.concatenate([s_rep, a_rep], axis=-1)
+    x = np.empty((*s.shape[:-1], a.size, s.shape[-1] + 1), np.float32)
+    x[..., :-1] = s[..., None, :]
+    x[..., -1] = a
+    return x
 
 
 def forward_numpy(layers: Layers, x: NDArray[np.float32]) -> NDArray[np.float32]:
