@@ -181,7 +181,8 @@ class AppConfig(_Strict):
 
     def dof(self, dof: Dof) -> DofConfig:
         """A DOF's config; one not listed is held at zero."""
-        return self.dofs.get(dof, DofConfig(controller="zero"))
+        listed = self.dofs.get(dof)  # not .get(dof, DofConfig(...)): that builds one a call
+        return listed if listed is not None else DofConfig(controller="zero")
 
 
 LIVE_FIELDS = (

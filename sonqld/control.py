@@ -33,7 +33,7 @@ from schemas import LearningSample, SensorReading, Telemetry, VelocityCommand, W
 from sonqld.appconfig import AppConfig
 from sonqld.core import Layers, q_values
 from sonqld.core.config import SONQLConfig
-from sonqld.core.policy import epsilon_greedy
+from sonqld.core.policy import epsilon_greedy_one
 
 AVERAGE_WINDOW = 20
 MAX_WEIGHT = 1e6
@@ -246,7 +246,7 @@ class Controller:
         assert slot.state is not None
         s = slot.config.scale_state(np.asarray(slot.state))
         q = q_values(slot.layers, s, slot.scaled_actions)
-        return float(slot.actions[epsilon_greedy(q[None], slot.epsilon, self.rng)[0]])
+        return float(slot.actions[epsilon_greedy_one(q, slot.epsilon, self.rng)])
 
     def _wall_guard(self, setpoints: dict[Dof, float]) -> bool:
         """Near the tank wall and facing it, no forward surge. True if it overrode."""

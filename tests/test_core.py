@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from sonqld.core import SampleDatabase, SONQLConfig, epsilon_greedy, forward_numpy, q_values
 from sonqld.core.network import init_layers, select
+from sonqld.core.policy import epsilon_greedy_one
 from sonqld.core.sonql import SONQL
 from sonqld.core.torch_network import augment, forward_torch, q_all_actions, to_torch
 
@@ -198,6 +199,16 @@ def test_epsilon_greedy_explores_at_rate_epsilon() -> None:
     picks = epsilon_greedy(q, 0.3, rng)
     assert abs((picks != 1).mean() - 0.3 * 2 / 3) < 0.01
     assert set(np.unique(epsilon_greedy(q, 1.0, rng)).tolist()) == {0, 1, 2}
+
+
+def test_the_one_state_choice_draws_exactly_as_the_batched_one() -> None:
+    """The daemon's scalar path must leave every seeded run (parity, tests) unchanged."""
+    q_rng = np.random.default_rng(1)
+    batched, scalar = np.random.default_rng(7), np.random.default_rng(7)
+    for _ in range(2000):
+        q = q_rng.normal(size=21).astype(np.float32)
+        assert epsilon_greedy_one(q, 0.3, scalar) == epsilon_greedy(q[None], 0.3, batched)[0]
+    assert scalar.random() == batched.random()
 
 
 def test_forward_numpy_single_network_shapes() -> None:
