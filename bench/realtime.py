@@ -38,18 +38,31 @@ def hog() -> subprocess.Popen[bytes]:
 
 
 def wake_probe(period: float, stop: Event, out: Path) -> None:
-    """Sleep to each deadline until `stop`; write each wake-up's lateness (s) to `out`."""
+    """Sleep to each deadline until `stop`; write each wake-up's [deadline, lateness] (s) to
+    `out` (deadlines on `time.monotonic()`, the clock of the daemon's `tick_start`)."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBE_PRIORITY))
     except (AttributeError, PermissionError) as exc:
         print(f"wake probe at normal priority: {exc}", file=sys.stderr)
-    lateness = []
+    wakes = []
     deadline = time.monotonic() + period
     while not stop.is_set():
         time.sleep(max(0.0, deadline - time.monotonic()))
-        lateness.append(time.monotonic() - deadline)
+        wakes.append((deadline, time.monotonic() - deadline))
         deadline += period
-    out.write_text(json.dumps(lateness))
+    out.write_text(json.dumps(wakes))
+
+
+def late_ticks(
+    metrics: dict[str, list[float]], wakes: list[list[float]], over: float
+) -> dict[str, float]:
+    """The daemon's ticks later than `over` s, and how many of them overlap a wake-up of the
+    probe more than 1 ms late: a stall of the machine that both processes saw."""
+    stalls = [(d, d + late) for d, late in wakes if late > 1e-3]
+    ticks = zip(metrics["tick_start"], metrics["lateness"], strict=True)
+    late = [(start - lag, start) for start, lag in ticks if lag > over]
+    shared = sum(any(a <= d and b >= c for c, d in stalls) for a, b in late)
+    return {"over_ms": over * 1e3, "ticks": len(late), "beside_a_probe_stall": shared}
 
 
 def cpu_times() -> list[int]:
@@ -91,6 +104,8 @@ def main() -> None:
     spent = [b - a for a, b in zip(before, cpu_times(), strict=False)]
     summary = json.loads((args.out / "summary.json").read_text())
     rt = summary["realtime"]
+    metrics = json.loads((args.out / "metrics.json").read_text())
+    wakes = json.loads(probe_file.read_text())
     result = {
         "ticks": rt["tick_lateness"]["n"],
         "time_scale": args.time_scale,
@@ -99,7 +114,8 @@ def main() -> None:
         "realtime": rt,
         "learner_sweeps_per_s": {d: s["sweeps_per_s"] for d, s in summary["learner"].items()},
         "wall_seconds": summary["wall_seconds"],
-        "wake_probe": percentiles(json.loads(probe_file.read_text())),
+        "wake_probe": percentiles([late for _, late in wakes]),
+        "late_ticks": [late_ticks(metrics, wakes, over) for over in (1e-3, period_ms / 2e3)],
         "steal_percent": 100.0 * spent[7] / sum(spent) if len(spent) > 7 else None,
     }
     (args.out / "realtime.json").write_text(json.dumps(result, indent=2))
@@ -111,6 +127,11 @@ def main() -> None:
     for name, f in rows.items():
         cells = "  ".join(f"{p} {f[p + '_ms']:.3f} ms" for p in ("p50", "p99", "max"))
         print(f"{name:24s} {cells}")
+    for late in result["late_ticks"]:
+        print(
+            f"ticks later than {late['over_ms']:.1f} ms: {late['ticks']}, of which "
+            f"{late['beside_a_probe_stall']} while the probe too woke > 1 ms late"
+        )
     if result["steal_percent"] is not None:
         print(f"steal: {result['steal_percent']:.1f} % of the CPU time during the run")
     print(f"learner sweeps/s (last stats): {result['learner_sweeps_per_s']}")

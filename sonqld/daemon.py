@@ -128,6 +128,9 @@ class Metrics:
     lateness: deque[float] = field(init=False)
     """Tick start minus its reading's arrival (clocked: minus the wait's start if the reading was
     there before it, minus the wait's end if none came); in lock-step minus the arrival, s."""
+    tick_start: deque[float] = field(init=False)
+    """`time.monotonic()` at each tick's start (one per `lateness`): the system-wide clock, to
+    set a late tick beside what other processes saw at that moment."""
     latency: deque[float] = field(init=False)
     """Reading arrival to command sent, s."""
     weights_delay: deque[float] = field(init=False)
@@ -135,8 +138,13 @@ class Metrics:
 
     def __post_init__(self) -> None:
         self.lateness = deque(maxlen=self.keep)
+        self.tick_start = deque(maxlen=self.keep)
         self.latency = deque(maxlen=self.keep)
         self.weights_delay = deque(maxlen=self.keep)
+
+    def tick(self, start: float, lateness: float) -> None:
+        self.tick_start.append(start)
+        self.lateness.append(lateness)
 
     def summary(self) -> dict[str, object]:
         return {
@@ -151,6 +159,7 @@ class Metrics:
         data = {
             "summary": self.summary(),
             "lateness": list(self.lateness),
+            "tick_start": list(self.tick_start),
             "latency": list(self.latency),
             "weights_delay": list(self.weights_delay),
         }
@@ -406,7 +415,7 @@ class Daemon:
             return
         for dof, s in samples.items():
             self._samples[dof].put(encode(s))
-        self.metrics.lateness.append(start - arrival)
+        self.metrics.tick(start, start - arrival)
         self._pending = (arrival, reading.stamp)
         if self.cfg.daemon.lock_step and samples and not self.ctl.weights_cover(reading.stamp):
             self._disarm_watchdog()
@@ -479,7 +488,7 @@ class Daemon:
         if latest is not None and latest is not self._used:
             self._tick_on(latest, start, expected - self.cfg.daemon.realtime.spin)
         else:
-            self.metrics.lateness.append(start - limit)
+            self.metrics.tick(start, start - limit)
         if start - self._last_valid >= self.cfg.daemon.stale_after * period:
             self._on_stale(expected, rearm=False)
         self._k += 1
@@ -503,7 +512,7 @@ class Daemon:
     ) -> None:
         """Tick on `latest`; lateness from its arrival, or from when the wait began if later."""
         self._used = latest
-        self.metrics.lateness.append(start - max(latest[1], waited_from))
+        self.metrics.tick(start, start - max(latest[1], waited_from))
         self._follow_phase(latest[1])
         self.on_reading(*latest)
 

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -84,6 +85,10 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     assert greedy > evaluate(UrisConfig(), 0, 400, hold_still)[Dof.YAW] + 0.3
     rt = summary["realtime"]
     assert rt["tick_lateness"]["n"] >= 99 and rt["weights_publish_to_use"]["n"] >= 99
+    metrics = json.loads((out / "metrics.json").read_text())  # bench/realtime.py reads these
+    starts = metrics["tick_start"]
+    assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
+    assert all(a < b for a, b in pairwise(starts))
 
 
 def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blind(
