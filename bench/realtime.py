@@ -8,7 +8,9 @@ sweeps/s, and writes them to OUT/realtime.json.
 Beside it, the machine's own floor: a probe process at a SCHED_FIFO priority above the
 daemon's that only sleeps to each period's deadline and records how late it wakes, and the
 share of CPU time the hypervisor stole (/proc/stat). A daemon can be no more punctual than
-that probe; on a shared VM the probe's p99 is often above the targets by itself.
+that probe; on a shared VM the probe's p99 is often above the targets by itself. Both clocks
+are `time.monotonic()`, so the late ticks that overlap a late wake-up of the probe (a stall of
+the machine, not of the daemon) are counted apart (`late_ticks`).
 
     .venv/bin/python bench/realtime.py --ticks 10000 --out bench-out/realtime
 """
