@@ -120,9 +120,11 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
             "lock_step": lock_step,
             "time_scale": 1.0 if lock_step else args.time_scale,
         },
-        "learner": {"seed": args.seed, "sweeps_per_sample": args.lock_step},
+        "learner": {"seed": args.seed},
         "zenoh": ZenohConfig(connect=(endpoint,)).model_dump(),
     }
+    if lock_step:  # otherwise the config's own learner mode (free-running unless it says K)
+        overrides["learner"] = {"seed": args.seed, "sweeps_per_sample": args.lock_step}
     return load(path, overrides)
 
 

@@ -37,7 +37,8 @@ from schemas import (
 )
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
-from sonqld.demo import free_port
+from sonqld.cli import build_parser
+from sonqld.demo import demo_config, free_port
 
 WAIT_S = 30.0
 STREAM = StreamId("uris1", "target_following", "yaw")
@@ -89,6 +90,19 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     starts = metrics["tick_start"]
     assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
     assert all(a < b for a, b in pairwise(starts))
+
+
+def test_demo_keeps_the_configs_learner_mode_unless_told_to_lock_step(tmp_path: Path) -> None:
+    conf = tmp_path / "yaw.json"
+    data = load(CONFIG_DIR / "uris-yaw.toml", {"learner": {"sweeps_per_sample": 5}})
+    conf.write_text(data.model_dump_json())
+    common = ["demo", "--config", str(conf), "--out", str(tmp_path)]
+    scaled = demo_config(build_parser().parse_args(common), "tcp/127.0.0.1:7447")
+    assert scaled.learner.sweeps_per_sample == 5 and not scaled.daemon.lock_step
+    stepped = demo_config(build_parser().parse_args([*common, "--lock-step", "3"]), "tcp/x:1")
+    assert stepped.learner.sweeps_per_sample == 3 and stepped.daemon.lock_step
+    default = demo_config(build_parser().parse_args(["demo", "--out", str(tmp_path)]), "tcp/x:1")
+    assert default.learner.sweeps_per_sample is None  # the examples' learner is free-running
 
 
 def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blind(
