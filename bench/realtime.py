@@ -27,6 +27,7 @@ import time
 from multiprocessing.synchronize import Event
 from pathlib import Path
 
+from sonqld.appconfig import CONFIG_DIR, load
 from sonqld.daemon import percentiles
 
 PERIOD_S = 0.3
@@ -91,7 +92,11 @@ def main() -> None:
     hogs = [hog() for _ in range(args.hogs)]
     before = cpu_times()
     try:
+        config = args.out / "bench-config.json"  # the learner free-running, saturating a core
+        free = load(CONFIG_DIR / "uris-yaw.toml", {"learner": {"sweeps_per_sample": None}})
+        config.write_text(free.model_dump_json())
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
+        argv += ["--config", str(config)]
         argv += ["--time-scale", str(args.time_scale), "--sim-minutes", f"{minutes:.4f}"]
         demo = subprocess.Popen([*argv, "--out", str(args.out)])
         probe.start()

@@ -133,8 +133,8 @@ class LearnerConfig(_Strict):
     sweeps_per_sample: int | None = Field(
         None,
         ge=1,
-        description="lock-step: exactly this many sweeps per received sample, then publish; "
-        "None: sweep continuously with all spare CPU",
+        description="exactly this many sweeps per received sample (weights no more often "
+        "than publish_period); None: sweep continuously with all spare CPU",
     )
     publish_period: float = Field(0.1, ge=0, description="wall s between weight publications")
     stats_period: float = Field(1.0, gt=0, description="wall s between learner stats")

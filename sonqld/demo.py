@@ -123,8 +123,9 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
         "learner": {"seed": args.seed},
         "zenoh": ZenohConfig(connect=(endpoint,)).model_dump(),
     }
-    if lock_step:  # otherwise the config's own learner mode (free-running unless it says K)
-        overrides["learner"] = {"seed": args.seed, "sweeps_per_sample": args.lock_step}
+    if lock_step:  # else the config's own learner mode; the daemon waits for every sample's
+        lock = {"sweeps_per_sample": args.lock_step, "publish_period": 0.0}
+        overrides["learner"] = {"seed": args.seed, **lock}
     return load(path, overrides)
 
 

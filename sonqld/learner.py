@@ -5,8 +5,10 @@ one database and network per stream it hears, and sweeps them in its main thread
 - free-running (default): one sweep per stream round-robin, as fast as the CPU the control
   loop leaves allows; weights at once after a stream's first sweep, then no more often than
   `publish_period`;
-- lock-step (`sweeps_per_sample = K`): exactly K sweeps after each sample, then the weights,
-  so the result does not depend on the machine's load.
+- K sweeps per sample (`sweeps_per_sample = K`): exactly K sweeps after each sample, so the
+  learning does not depend on the machine's speed or load; weights at once after the first
+  sample, then no more often than `publish_period` (0 in `sonqld demo --lock-step`: after every
+  sample, which the lock-step daemon waits for).
 Zenoh's callbacks only decode and queue. Stats go out every `stats_period`.
 
 Persistence and recovery: every `checkpoint_period`, on SIGTERM and on the admin `checkpoint`
@@ -73,6 +75,8 @@ class _Stream:
     """When weights last went out (monotonic); None before the first publication."""
     sweeps: int = 0
     """Sweeps since the last stats."""
+    unpublished: bool = False
+    """Swept since the weights last went out."""
     paused: bool = False
     """Admin `pause`: samples are still stored, but no sweeps and no weights."""
 
@@ -170,6 +174,13 @@ class Learner:
     def _publish(self, s: _Stream) -> None:
         s.weights.put(encode(s.learner.weights()), attachment=bus.wall_stamp())
         s.last_publish = time.monotonic()
+        s.unpublished = False
+
+    def _publish_if_due(self, s: _Stream) -> None:
+        """Publish the first weights at once, later ones `publish_period` apart."""
+        period = self.cfg.learner.publish_period
+        if s.last_publish is None or time.monotonic() - s.last_publish >= period:
+            self._publish(s)
 
     def _take_in(self) -> None:
         lock_step = self.cfg.learner.sweeps_per_sample
@@ -186,11 +197,11 @@ class Learner:
                 for _ in range(lock_step):
                     s.learner.sweep()
                 s.sweeps += lock_step
-                self._publish(s)
+                s.unpublished = True
+                self._publish_if_due(s)
 
     def _sweep_all(self) -> bool:
         """One sweep per stream with samples; publish what is due. False if nothing to do."""
-        period = self.cfg.learner.publish_period
         worked = False
         for s in self.streams.values():
             if s.learner.db_size == 0 or s.paused:
@@ -198,8 +209,7 @@ class Learner:
             s.learner.sweep()
             s.sweeps += 1
             worked = True
-            if s.last_publish is None or time.monotonic() - s.last_publish >= period:
-                self._publish(s)
+            self._publish_if_due(s)
         return worked
 
     def _stats(self, elapsed: float) -> None:
@@ -377,7 +387,15 @@ class Learner:
         while not self.stop.is_set():
             self._take_in()
             if not (free and self._sweep_all()):
-                self.wake.wait(timeout=min(self.cfg.learner.stats_period, ping or 1.0))
+                pending = [s for s in self.streams.values() if s.unpublished]
+                for s in pending:  # K sweeps per sample: what the last samples taught goes out
+                    self._publish_if_due(s)
+                timeout = min(self.cfg.learner.stats_period, ping or 1.0)
+                period = self.cfg.learner.publish_period
+                for s in pending:
+                    if s.unpublished and s.last_publish is not None:
+                        timeout = min(timeout, max(0.0, s.last_publish + period - time.monotonic()))
+                self.wake.wait(timeout=timeout)
                 self.wake.clear()
             self._admin()
             if self.reload_due:
@@ -459,7 +477,7 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         log.info(
             "learner up on %s (%s, %s)",
             learner.pattern(),
-            "free-running" if mode is None else f"lock-step, {mode} sweeps per sample",
+            "free-running" if mode is None else f"{mode} sweeps per sample",
             cfg.learner.device,
         )
         where = f"checkpoints in {directory}" if directory else "no checkpoints"

@@ -93,16 +93,17 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
 
 
 def test_demo_keeps_the_configs_learner_mode_unless_told_to_lock_step(tmp_path: Path) -> None:
-    conf = tmp_path / "yaw.json"
-    data = load(CONFIG_DIR / "uris-yaw.toml", {"learner": {"sweeps_per_sample": 5}})
+    conf = tmp_path / "yaw.json"  # free-running, as bench/realtime.py asks for it
+    data = load(CONFIG_DIR / "uris-yaw.toml", {"learner": {"sweeps_per_sample": None}})
     conf.write_text(data.model_dump_json())
     common = ["demo", "--config", str(conf), "--out", str(tmp_path)]
     scaled = demo_config(build_parser().parse_args(common), "tcp/127.0.0.1:7447")
-    assert scaled.learner.sweeps_per_sample == 5 and not scaled.daemon.lock_step
+    assert scaled.learner.sweeps_per_sample is None and not scaled.daemon.lock_step
     stepped = demo_config(build_parser().parse_args([*common, "--lock-step", "3"]), "tcp/x:1")
     assert stepped.learner.sweeps_per_sample == 3 and stepped.daemon.lock_step
+    assert stepped.learner.publish_period == 0.0  # the lock-step daemon waits for every sample
     default = demo_config(build_parser().parse_args(["demo", "--out", str(tmp_path)]), "tcp/x:1")
-    assert default.learner.sweeps_per_sample is None  # the examples' learner is free-running
+    assert default.learner.sweeps_per_sample == 5 and default.learner.publish_period == 0.1
 
 
 def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blind(

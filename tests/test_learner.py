@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from itertools import pairwise
 from pathlib import Path
 
+import pytest
+import zenoh
+from procs import STREAM, Rig, wait_for
+
 from plant_sim.uris.config import Dof, UrisConfig
-from schemas import LearningSample
-from sonqld import episode
+from schemas import LearningSample, StreamTopic, Weights, decode, encode, stream_key
+from sonqld import bus, episode
 from sonqld.appconfig import AppConfig, DofConfig
 from sonqld.control import check_weights
 from sonqld.learning import StreamLearner, stream_seed
@@ -116,3 +125,43 @@ def test_sources_dedupe_by_seq_and_hand_over_only_when_silent() -> None:
     assert ln.take(sample(0), "b", 4.0) is None  # a silent for 3 s: b (a restarted daemon)
     assert ln.take(sample(1), "b", 4.1) is None
     assert (ln.received, ln.missed) == (4, 0)
+
+
+@pytest.fixture
+def stack() -> Iterator[ExitStack]:
+    with ExitStack() as s:
+        yield s
+
+
+def test_k_sweeps_per_sample_publish_at_once_then_per_period_and_the_last_samples_go_out(
+    tmp_path: Path, stack: ExitStack
+) -> None:
+    """Ten samples in a burst: the first one's weights at once, the rest's one period later,
+    though no sample follows them; never two publications within the period."""
+    rig = Rig(stack, tmp_path, learner={"sweeps_per_sample": 2, "publish_period": 0.5})
+    key = stream_key(STREAM, StreamTopic.WEIGHTS)
+    got: list[tuple[float, Weights]] = []
+    lock = threading.Lock()
+
+    def on(s: zenoh.Sample) -> None:
+        with lock:
+            got.append((time.monotonic(), decode(key, s.payload.to_bytes(), Weights)))
+
+    sub = rig.session.declare_subscriber(key, on)
+    stack.callback(sub.undeclare)
+    rig.start("learner")
+    pub = bus.stream_publisher(rig.session, stream_key(STREAM, StreamTopic.SAMPLES))
+    stack.callback(pub.undeclare)
+    for i in range(10):
+        pub.put(encode(sample(i)))
+    last = sample(9).stamp
+    wait_for(lambda: bool(got) and got[-1][1].stamp == last, "the last sample's weights", 10.0)
+    time.sleep(1.2)  # two periods more: nothing new to publish, so nothing goes out
+    with lock:
+        arrivals = [t for t, _ in got]
+        versions = [w.version for _, w in got]
+        stamps = [w.stamp for _, w in got]
+    assert stamps[0] < last and stamps[-1] == last
+    assert versions == sorted(set(versions))
+    assert all(b - a > 0.4 for a, b in pairwise(arrivals)), arrivals
+    assert len(got) <= 3, stamps
