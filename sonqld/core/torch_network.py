@@ -16,6 +16,13 @@ BIAS_DRIVE = 20.0
 """Pre-activation of each hidden layer's constant unit: tanh(20) is exactly 1.0 in float32."""
 
 
+def tanh_(h: torch.Tensor) -> torch.Tensor:
+    """tanh in place, as 2σ(2h) − 1: within 2e-7 of `torch.tanh` and 2.5× faster on the CPU
+    (torch's tanh costs 3.4 ns an element here, its sigmoid 1 ns); exact at the constant unit
+    (σ(2·BIAS_DRIVE) rounds to 1)."""
+    return torch.sigmoid(h.mul_(2.0), out=h).mul_(2.0).sub_(1.0)
+
+
 def forward_torch(layers: TorchLayers, x: torch.Tensor) -> torch.Tensor:
     """The same forward pass in torch, for batched layers (T, out, in) and x (T, N, in)."""
     h = x
@@ -65,7 +72,7 @@ def forward_augmented(weights: list[torch.Tensor], inputs: torch.Tensor) -> list
     activations = [inputs]
     for i, w in enumerate(weights):
         h = torch.bmm(activations[-1], w)
-        activations.append(h.tanh_() if i < len(weights) - 1 else h)
+        activations.append(tanh_(h) if i < len(weights) - 1 else h)
     return activations
 
 
@@ -88,5 +95,5 @@ def q_all_actions(
     h = torch.bmm(states, folded)
     h = h.view(n_nets, n * scaled_actions.numel(), w1.shape[2])
     if rest:
-        h = forward_augmented(rest, h.tanh_())[-1]
+        h = forward_augmented(rest, tanh_(h))[-1]
     return h.view(n_nets, n, scaled_actions.numel())
