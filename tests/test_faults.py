@@ -10,11 +10,9 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
-import pytest
 from procs import ROBOT, SONQLD, STREAM, Rig, wait_for
 
 from plant_sim.uris.config import UrisConfig
@@ -23,12 +21,6 @@ from plant_sim.uris.sim import UrisSim
 from schemas import LearningSample, PlantTopic, StreamTopic, encode, plant_key, stream_key
 from sonqld import bus
 from sonqld.checkpoint import read_checkpoint
-
-
-@pytest.fixture
-def stack() -> Iterator[ExitStack]:
-    with ExitStack() as s:
-        yield s
 
 
 def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every_sample(

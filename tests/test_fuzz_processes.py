@@ -10,23 +10,15 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
-import pytest
 import zenoh
 from fuzzing import BIG_VERSION, payloads
 from procs import ROBOT, Rig, wait_for
 
 from schemas import PlantTopic, plant_key
 from sonqld import admin
-
-
-@pytest.fixture
-def stack() -> Iterator[ExitStack]:
-    with ExitStack() as s:
-        yield s
 
 
 def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(

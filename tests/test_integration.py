@@ -13,12 +13,11 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from contextlib import ExitStack
 from itertools import pairwise
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from plant_sim.uris.config import Dof, UrisConfig
@@ -42,12 +41,6 @@ from sonqld.demo import demo_config, free_port
 
 WAIT_S = 30.0
 STREAM = StreamId("uris1", "target_following", "yaw")
-
-
-@pytest.fixture
-def stack() -> Iterator[ExitStack]:
-    with ExitStack() as s:
-        yield s
 
 
 def spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from contextlib import ExitStack
 from itertools import pairwise
 from pathlib import Path
 
-import pytest
 import zenoh
 from procs import STREAM, Rig, wait_for
 
@@ -125,12 +123,6 @@ def test_sources_dedupe_by_seq_and_hand_over_only_when_silent() -> None:
     assert ln.take(sample(0), "b", 4.0) is None  # a silent for 3 s: b (a restarted daemon)
     assert ln.take(sample(1), "b", 4.1) is None
     assert (ln.received, ln.missed) == (4, 0)
-
-
-@pytest.fixture
-def stack() -> Iterator[ExitStack]:
-    with ExitStack() as s:
-        yield s
 
 
 def test_k_sweeps_per_sample_publish_at_once_then_per_period_and_the_last_samples_go_out(
