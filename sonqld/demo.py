@@ -114,18 +114,18 @@ class Progress:
 def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     path = args.config or CONFIG_DIR / f"uris-{args.dof}.toml"
     lock_step = args.lock_step is not None
+    learner: dict[str, object] = {"seed": args.seed}
+    if lock_step:  # the daemon waits for every sample's weights; else the config's own mode
+        learner |= {"sweeps_per_sample": args.lock_step, "publish_period": 0.0}
     overrides: dict[str, object] = {
         "daemon": {
             "seed": args.seed,
             "lock_step": lock_step,
             "time_scale": 1.0 if lock_step else args.time_scale,
         },
-        "learner": {"seed": args.seed},
+        "learner": learner,
         "zenoh": ZenohConfig(connect=(endpoint,)).model_dump(),
     }
-    if lock_step:  # else the config's own learner mode; the daemon waits for every sample's
-        lock = {"sweeps_per_sample": args.lock_step, "publish_period": 0.0}
-        overrides["learner"] = {"seed": args.seed, **lock}
     return load(path, overrides)
 
 

@@ -25,6 +25,7 @@ between sweeps.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import threading
@@ -181,6 +182,17 @@ class Learner:
         period = self.cfg.learner.publish_period
         if s.last_publish is None or time.monotonic() - s.last_publish >= period:
             self._publish(s)
+
+    def _publish_pending(self) -> float:
+        """K sweeps per sample: publish what the last samples taught once it is due; returns
+        the seconds until the next such publication (inf if nothing waits)."""
+        period, due_in = self.cfg.learner.publish_period, math.inf
+        for s in self.streams.values():
+            if s.unpublished:
+                self._publish_if_due(s)
+            if s.unpublished and s.last_publish is not None:
+                due_in = min(due_in, max(0.0, s.last_publish + period - time.monotonic()))
+        return due_in
 
     def _take_in(self) -> None:
         lock_step = self.cfg.learner.sweeps_per_sample
@@ -387,15 +399,8 @@ class Learner:
         while not self.stop.is_set():
             self._take_in()
             if not (free and self._sweep_all()):
-                pending = [s for s in self.streams.values() if s.unpublished]
-                for s in pending:  # K sweeps per sample: what the last samples taught goes out
-                    self._publish_if_due(s)
-                timeout = min(self.cfg.learner.stats_period, ping or 1.0)
-                period = self.cfg.learner.publish_period
-                for s in pending:
-                    if s.unpublished and s.last_publish is not None:
-                        timeout = min(timeout, max(0.0, s.last_publish + period - time.monotonic()))
-                self.wake.wait(timeout=timeout)
+                due_in = self._publish_pending()
+                self.wake.wait(timeout=min(self.cfg.learner.stats_period, ping or 1.0, due_in))
                 self.wake.clear()
             self._admin()
             if self.reload_due:
