@@ -1,5 +1,6 @@
 """Speed of the SONQL core: learning iterations for 100 mountain-car trials side by side,
-in both update modes, and the cost of a database insert at thousands of samples.
+in both update modes (the batch one compiled and in torch), and the cost of a database insert
+at thousands of samples.
 
     .venv/bin/python bench/sonql_speed.py [--trials 100] [--threads 1]
 
@@ -20,9 +21,13 @@ from sonqld.core import SampleDatabase, SONQLConfig
 from sonqld.core.sonql import SONQL
 
 
-def filled_learner(config: SONQLConfig, trials: int, size: int) -> SONQL:
+def filled_learner(
+    config: SONQLConfig, trials: int, size: int, compiled: bool | None = None
+) -> SONQL:
     """A learner whose databases hold exactly `size` random samples each."""
-    agent = SONQL(config.model_copy(update={"density": 1e-9}), n_nets=trials, seed=0)
+    agent = SONQL(
+        config.model_copy(update={"density": 1e-9}), n_nets=trials, seed=0, compiled=compiled
+    )
     rng = np.random.default_rng(0)
     for _ in range(size):
         s = rng.uniform(-1, 1, (trials, 2)) * [1.2, 0.07]
@@ -51,15 +56,19 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), {args.trials} trials")
     for size in (150, 470):
-        batch = filled_learner(MOUNTAIN_CAR, args.trials, size)
-        ms = median_ms(batch.learn, 30)
-        print(
-            f"batch      D={size:4d}: {ms:7.2f} ms per iteration "
-            f"→ 20,000 iterations ≈ {ms * 20:.0f} s"
-        )
+        for compiled in (True, False):
+            batch = filled_learner(MOUNTAIN_CAR, args.trials, size, compiled)
+            ms = median_ms(batch.learn, 30)
+            print(
+                f"batch ({'compiled' if compiled else 'torch   '}) D={size:4d}: {ms:7.2f} ms per "
+                f"iteration → 20,000 iterations ≈ {ms * 20:.0f} s"
+            )
     seq = filled_learner(MOUNTAIN_CAR.model_copy(update={"update": "sequential"}), args.trials, 470)
     ms = median_ms(seq.learn, 3)
-    print(f"sequential D= 470: {ms:7.2f} ms per iteration → 20,000 iterations ≈ {ms * 20:.0f} s")
+    print(
+        f"sequential          D= 470: {ms:7.2f} ms per iteration "
+        f"→ 20,000 iterations ≈ {ms * 20:.0f} s"
+    )
     rng = np.random.default_rng(1)
     for size in (1000, 5000):
         db = SampleDatabase(1, state_dim=2, density=1e-9)

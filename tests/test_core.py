@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from sonqld.core import SampleDatabase, SONQLConfig, epsilon_greedy, forward_numpy, q_values
+from sonqld.core import SampleDatabase, SONQLConfig, epsilon_greedy, forward_numpy, native, q_values
 from sonqld.core.network import init_layers, select
 from sonqld.core.policy import epsilon_greedy_one
 from sonqld.core.sonql import SONQL
@@ -101,8 +103,10 @@ def flat(layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     return np.concatenate([a.ravel() for layer in layers for a in layer])
 
 
-def filled(cfg: SONQLConfig, n_nets: int = 2, n: int = 40, seed: int = 0) -> SONQL:
-    agent = SONQL(cfg, n_nets=n_nets, seed=seed)
+def filled(
+    cfg: SONQLConfig, n_nets: int = 2, n: int = 40, seed: int = 0, compiled: bool | None = None
+) -> SONQL:
+    agent = SONQL(cfg, n_nets=n_nets, seed=seed, compiled=compiled)
     rng = np.random.default_rng(seed + 100)
     for _ in range(n):
         s = rng.uniform(-1, 1, (n_nets, 2)) * [1.0, 0.07]
@@ -116,10 +120,13 @@ def filled(cfg: SONQLConfig, n_nets: int = 2, n: int = 40, seed: int = 0) -> SON
     return agent
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
 @pytest.mark.parametrize("hidden", [(6,), (15, 15)])
-def test_batch_update_is_one_gradient_step_on_the_summed_td_error(hidden: tuple[int, ...]) -> None:
+def test_batch_update_is_one_gradient_step_on_the_summed_td_error(
+    hidden: tuple[int, ...], compiled: bool
+) -> None:
     cfg = config(hidden=hidden, density=1e-6, learning_rate=1e-3)
-    agent = filled(cfg)
+    agent = filled(cfg, compiled=compiled)
     params = [t.requires_grad_() for layer in to_torch(agent.online_layers()) for t in layer]
     layers = list(zip(params[::2], params[1::2], strict=True))
     db, n = agent.db, agent.db.used
@@ -148,6 +155,30 @@ def test_batch_update_is_one_gradient_step_on_the_summed_td_error(hidden: tuple[
     for p, g, a in zip(params, grads, after, strict=True):
         torch.testing.assert_close(a, (p - cfg.learning_rate * g).detach(), atol=1e-6, rtol=1e-5)
     assert agent.updates.tolist() == db.sizes().tolist()
+
+
+@pytest.mark.parametrize("hidden", [(6,), (15, 15), (40, 9)])
+def test_compiled_batch_step_matches_torch_on_holes_terminals_and_clipped_targets(
+    hidden: tuple[int, ...],
+) -> None:
+    """The fused C step, the CPU default, against the torch step over many iterations: 130
+    samples (two blocks and a partial one) with evictions leaving holes, terminal samples,
+    targets clipped by an over-estimating output bias, networks whose weights differ."""
+    cfg = config(hidden=hidden, density=0.35, gamma=0.9, clip_targets=True, learning_rate=3e-3)
+    compiled, plain = (filled(cfg, n_nets=3, n=130, compiled=c) for c in (True, False))
+    assert compiled.compiled and not plain.compiled
+    assert (~compiled.db.valid[:, : compiled.db.used]).any(), "no holes to skip"
+    for agent in (compiled, plain):
+        with torch.no_grad():
+            agent.weights[-1][:, -1] += 12.0  # Q ≈ 12 > the bound 10: targets get clipped
+    for _ in range(50):
+        td = [agent.learn() for agent in (compiled, plain)]
+        np.testing.assert_allclose(td[0], td[1], rtol=1e-4)
+    np.testing.assert_allclose(
+        flat(compiled.online_layers()), flat(plain.online_layers()), atol=2e-5
+    )
+    with pytest.raises(ValueError, match="compiled batch step needs"):
+        SONQL(cfg.model_copy(update={"update": "sequential"}), compiled=True)
 
 
 def test_sequential_and_batch_differ_only_at_second_order_in_alpha() -> None:
@@ -273,3 +304,18 @@ def test_clipped_targets_keep_q_within_what_a_bounded_reward_allows() -> None:
         q = q_values(agent.online_layers(), np.linspace(-1, 1, 11)[:, None], [-1.0, 0.0, 1.0])
         peaks[name] = float(np.abs(q).max())
     assert peaks["clipped"] <= 10.5 < peaks["plain"], peaks
+
+
+def test_without_a_c_compiler_the_batch_step_stays_on_torch(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no library built earlier to find
+    native.load.cache_clear()
+    try:
+        assert native.load() is None
+        agent = filled(config())
+        assert not agent.compiled
+        assert np.isfinite(agent.learn()).all()
+    finally:
+        native.load.cache_clear()

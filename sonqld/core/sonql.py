@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from sonqld.core import native
 from sonqld.core.config import SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, init_layers
@@ -42,7 +43,10 @@ class SONQL:
         n_nets: int = 1,
         seed: int = 0,
         device: torch.device | str = "cpu",
+        compiled: bool | None = None,
     ) -> None:
+        """`compiled`: run the batch step as the fused C kernel (`native`); None chooses it
+        wherever it runs (the CPU, with gcc present), False keeps the torch step."""
         self.config = config
         self.n_nets = n_nets
         self.device = torch.device(device)
@@ -55,6 +59,13 @@ class SONQL:
             config.scale_action(config.actions()), dtype=torch.float32, device=self.device
         )
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
+        can_compile = config.update == "batch" and native.supports(self.weights)
+        if compiled and not can_compile:
+            raise ValueError(
+                "the compiled batch step needs update='batch', the CPU, float32 layers of at "
+                f"most {native.MAX_UNITS} units and a C compiler"
+            )
+        self.compiled = can_compile if compiled is None else compiled
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
         self.iterations = 0
@@ -88,13 +99,7 @@ class SONQL:
         if n == 0:
             return np.zeros(self.n_nets)
         if self.config.update == "batch":
-            batch = self._database_tensors(n)
-            valid_t = batch["valid"]
-            td_t = self._step(
-                batch["inputs"], batch["next_inputs"], batch["reward"], batch["live"], valid_t
-            )
-            valid = valid_t.cpu().numpy()
-            td = td_t.cpu().numpy()
+            td, valid = self._batch_update(n)
         else:
             td, valid = self._sequential_sweep(n)
         self.updates += self.db.sizes()
@@ -150,6 +155,30 @@ class SONQL:
             name: torch.as_tensor(a, device=self.device)
             for name, a in self._database_arrays(n).items()
         }
+
+    def _batch_update(self, n: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+        """One batch step, compiled or in torch; returns the TD errors (T, n) and validity."""
+        if self.compiled:
+            a = self._database_arrays(n)
+            c = self.config
+            td = native.batch_step(
+                self.weights,
+                a["inputs"],
+                a["next_inputs"],
+                a["reward"],
+                a["live"],
+                a["valid"],
+                self.scaled_actions_np,
+                c.gamma,
+                c.target_range,
+                c.learning_rate,
+            )
+            return td, a["valid"]
+        batch = self._database_tensors(n)
+        td_t = self._step(
+            batch["inputs"], batch["next_inputs"], batch["reward"], batch["live"], batch["valid"]
+        )
+        return td_t.cpu().numpy(), batch["valid"].cpu().numpy()
 
     def _sequential_sweep(self, n: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
         """Each learner visits its own samples in its own random order, one step per sample.

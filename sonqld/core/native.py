@@ -1,0 +1,130 @@
+"""The fused batch step (`batch_step.c`), compiled with gcc on first use and loaded with ctypes.
+
+The shared library is built for this CPU (`-march=native`) into a cache directory keyed by the
+source, the compiler flags and the machine, so the build (≈ 1 s) happens once per machine, as
+numba's cache does for the sequential update. Where gcc is missing or the build fails, `load`
+returns None and the batch update stays on torch.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import itertools
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("batch_step.c")
+FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-fno-math-errno")
+MAX_UNITS = 64
+MAX_LAYERS = 3
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root) / "sonqld"
+
+
+@functools.cache
+def load() -> ctypes.CDLL | None:
+    """The compiled library, or None (logged once) where it cannot be built here."""
+    compiler = shutil.which(os.environ.get("CC", "gcc"))
+    if compiler is None:
+        log.warning("no C compiler: the batch update runs on torch (slower)")
+        return None
+    source = SOURCE.read_bytes()
+    key = hashlib.sha1(
+        source + " ".join(FLAGS).encode() + compiler.encode() + platform.processor().encode()
+    ).hexdigest()[:16]
+    library = cache_dir() / f"batch_step-{key}.so"
+    if not library.exists():
+        library.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
+            built = Path(tmp) / library.name
+            result = subprocess.run(
+                [compiler, *FLAGS, "-o", str(built), str(SOURCE)],
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+            if result.returncode != 0:
+                log.warning(
+                    "building %s failed, the batch update runs on torch:\n%s",
+                    SOURCE.name,
+                    result.stderr,
+                )
+                return None
+            built.replace(library)  # atomic: concurrent builders race harmlessly
+    lib = ctypes.CDLL(str(library))
+    lib.sonql_batch_step.restype = ctypes.c_int
+    return lib
+
+
+def supports(weights: list[torch.Tensor]) -> bool:
+    """Whether the compiled step handles these augmented layers (CPU, float32, sizes)."""
+    return (
+        len(weights) <= MAX_LAYERS
+        and all(w.device.type == "cpu" and w.dtype == torch.float32 for w in weights)
+        and all(w.is_contiguous() and max(w.shape[1:]) <= MAX_UNITS for w in weights)
+        and all(a.shape[2] == b.shape[1] for a, b in itertools.pairwise(weights))
+        and weights[-1].shape[2] == 1
+        and load() is not None
+    )
+
+
+def _ptr(a: NDArray[np.generic] | torch.Tensor) -> ctypes.c_void_p:
+    return ctypes.c_void_p(a.data_ptr() if isinstance(a, torch.Tensor) else a.ctypes.data)
+
+
+def batch_step(
+    weights: list[torch.Tensor],
+    inputs: NDArray[np.float32],
+    next_inputs: NDArray[np.float32],
+    reward: NDArray[np.float32],
+    live: NDArray[np.bool_],
+    valid: NDArray[np.bool_],
+    scaled_actions: NDArray[np.float32],
+    gamma: float,
+    target_range: tuple[float, float],
+    learning_rate: float,
+) -> NDArray[np.float32]:
+    """`SONQL._step` in place on `weights`; returns the TD errors (zero where not valid)."""
+    lib = load()
+    assert lib is not None, "call supports() first"
+    n_nets, n_samples = valid.shape
+    arrays = [inputs, next_inputs, reward, live, valid, scaled_actions]
+    if not all(a.flags.c_contiguous for a in arrays):
+        raise ValueError("the compiled step needs C-contiguous arrays")
+    sizes = (ctypes.c_int * (len(weights) + 1))(weights[0].shape[1], *(w.shape[2] for w in weights))
+    pointers = (ctypes.c_void_p * len(weights))(*(w.data_ptr() for w in weights))
+    td = np.zeros((n_nets, n_samples), np.float32)
+    status = lib.sonql_batch_step(
+        ctypes.c_int(n_nets),
+        ctypes.c_int(n_samples),
+        ctypes.c_int(len(weights)),
+        sizes,
+        pointers,
+        *(_ptr(a) for a in arrays[:5]),
+        _ptr(scaled_actions),
+        ctypes.c_int(scaled_actions.size),
+        ctypes.c_float(gamma),
+        ctypes.c_float(target_range[0]),
+        ctypes.c_float(target_range[1]),
+        ctypes.c_float(learning_rate),
+        _ptr(td),
+    )
+    if status != 0:
+        raise ValueError(f"the compiled batch step refused these layer sizes (status {status})")
+    return td
