@@ -310,6 +310,7 @@ def test_without_a_c_compiler_the_batch_step_stays_on_torch(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no library built earlier to find
     native.load.cache_clear()
     try:
@@ -317,5 +318,22 @@ def test_without_a_c_compiler_the_batch_step_stays_on_torch(
         agent = filled(config())
         assert not agent.compiled
         assert np.isfinite(agent.learn()).all()
+    finally:
+        native.load.cache_clear()
+
+
+def test_an_unwritable_cache_builds_the_step_for_this_process_only(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """A hardened service (read-only home) still gets the compiled step."""
+    blocked = tmp_path / "a-file-not-a-directory"
+    blocked.write_text("")
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocked))
+    native.load.cache_clear()
+    try:
+        assert native.load() is not None
+        assert filled(config()).compiled
+        assert not native.cache_dir().exists()
     finally:
         native.load.cache_clear()

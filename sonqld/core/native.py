@@ -2,8 +2,10 @@
 
 The shared library is built for this CPU (`-march=native`) into a cache directory keyed by the
 source, the compiler flags and the machine, so the build (≈ 1 s) happens once per machine, as
-numba's cache does for the sequential update. Where gcc is missing or the build fails, `load`
-returns None and the batch update stays on torch.
+numba's cache does for the sequential update: systemd's $CACHE_DIRECTORY for a service, else
+$XDG_CACHE_HOME or ~/.cache; where that cannot be written (a read-only home), a temporary one
+for this process. Where gcc is missing or the build fails, `load` returns None and the batch
+update stays on torch.
 """
 
 from __future__ import annotations
@@ -33,8 +35,32 @@ MAX_LAYERS = 3
 
 
 def cache_dir() -> Path:
+    if service_cache := os.environ.get("CACHE_DIRECTORY"):
+        return Path(service_cache.split(":")[0])
     root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(root) / "sonqld"
+
+
+def _build(compiler: str, library: Path) -> bool:
+    """Compile into `library` (written whole, then renamed: concurrent builders race harmlessly)."""
+    library.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
+        built = Path(tmp) / library.name
+        result = subprocess.run(
+            [compiler, *FLAGS, "-o", str(built), str(SOURCE)],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if result.returncode != 0:
+            log.warning(
+                "building %s failed, the batch update runs on torch:\n%s",
+                SOURCE.name,
+                result.stderr,
+            )
+            return False
+        built.replace(library)
+    return True
 
 
 @functools.cache
@@ -46,30 +72,42 @@ def load() -> ctypes.CDLL | None:
         return None
     source = SOURCE.read_bytes()
     key = hashlib.sha1(
-        source + " ".join(FLAGS).encode() + compiler.encode() + platform.processor().encode()
+        source + " ".join(FLAGS).encode() + compiler.encode() + _cpu_signature().encode()
     ).hexdigest()[:16]
     library = cache_dir() / f"batch_step-{key}.so"
-    if not library.exists():
-        library.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
-            built = Path(tmp) / library.name
-            result = subprocess.run(
-                [compiler, *FLAGS, "-o", str(built), str(SOURCE)],
-                capture_output=True,
-                text=True,
-                check=False,
-            )
-            if result.returncode != 0:
-                log.warning(
-                    "building %s failed, the batch update runs on torch:\n%s",
-                    SOURCE.name,
-                    result.stderr,
-                )
-                return None
-            built.replace(library)  # atomic: concurrent builders race harmlessly
+    try:
+        if not library.exists() and not _build(compiler, library):
+            return None
+    except OSError as error:
+        log.info(
+            "cannot write %s (%s): building the batch step for this process only",
+            library.parent,
+            error,
+        )
+        with tempfile.TemporaryDirectory(prefix="sonqld-") as private:
+            # the library stays loaded once its file is gone
+            own = Path(private) / library.name
+            return _open(own) if _build(compiler, own) else None
+    return _open(library)
+
+
+def _open(library: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(library))
     lib.sonql_batch_step.restype = ctypes.c_int
     return lib
+
+
+def _cpu_signature() -> str:
+    """What `-march=native` compiles for: the CPU's model and flags (a home shared between
+    machines must not hand one CPU's build to another)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine()
+    wanted = ("model name", "flags", "Features", "CPU part")
+    return platform.machine() + "".join(
+        sorted({line for line in lines if line.split(":")[0].strip() in wanted})
+    )
 
 
 def supports(weights: list[torch.Tensor]) -> bool:
