@@ -142,9 +142,21 @@ def batch_step(
     lib = load()
     assert lib is not None, "call supports() first"
     n_nets, n_samples = valid.shape
-    arrays = [inputs, next_inputs, reward, live, valid, scaled_actions]
-    if not all(a.flags.c_contiguous for a in arrays):
-        raise ValueError("the compiled step needs C-contiguous arrays")
+    width = weights[0].shape[1]  # [s, a, 1]
+    expected = {
+        "inputs": (inputs, np.float32, (n_nets, n_samples, width)),
+        "next_inputs": (next_inputs, np.float32, (n_nets, n_samples, width - 1)),
+        "reward": (reward, np.float32, (n_nets, n_samples)),
+        "live": (live, np.bool_, (n_nets, n_samples)),
+        "valid": (valid, np.bool_, (n_nets, n_samples)),
+        "scaled_actions": (scaled_actions, np.float32, (scaled_actions.size,)),
+    }
+    for name, (a, dtype, shape) in expected.items():
+        if a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
+            raise ValueError(
+                f"{name}: the compiled step needs a C-contiguous {np.dtype(dtype)} array "
+                f"{shape}, got {a.dtype} {a.shape}"
+            )
     sizes = (ctypes.c_int * (len(weights) + 1))(weights[0].shape[1], *(w.shape[2] for w in weights))
     pointers = (ctypes.c_void_p * len(weights))(*(w.data_ptr() for w in weights))
     td = np.zeros((n_nets, n_samples), np.float32)
@@ -154,8 +166,7 @@ def batch_step(
         ctypes.c_int(len(weights)),
         sizes,
         pointers,
-        *(_ptr(a) for a in arrays[:5]),
-        _ptr(scaled_actions),
+        *(_ptr(a) for a, _, _ in expected.values()),
         ctypes.c_int(scaled_actions.size),
         ctypes.c_float(gamma),
         ctypes.c_float(target_range[0]),
