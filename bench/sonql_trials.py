@@ -1,0 +1,44 @@
+"""The speed target of the mountain-car benchmark: 100 SONQL trials × 20,000 iterations (D≈470),
+with the benchmark's evaluation phases, timed; and the figures the target asks of them.
+
+    .venv/bin/python bench/sonql_trials.py [--trials 100] [--iterations 20000] [--seed 0]
+
+Runs `sonql_d470` of `sonqld bench mountain-car` alone (the same call, so the same per-trial
+results for the same seed) and prints its wall time, the 10k-start mean ± std, median, worst
+trial and how many trials end above 60.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from sonqld.bench.mountain_car import MOUNTAIN_CAR, train_sonql_parallel
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--iterations", type=int, default=20_000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    start = time.perf_counter()
+    run = train_sonql_parallel(
+        MOUNTAIN_CAR, args.trials, args.iterations, args.seed, eval_every=args.iterations // 20
+    )
+    wall = time.perf_counter() - start
+    final = np.asarray(run.final_10k)
+    print(
+        f"{args.trials} trials x {args.iterations} iterations, seed {args.seed}: {wall:.1f} s wall"
+    )
+    print(
+        f"10k starts: {final.mean():.2f} ± {final.std():.2f}, median {np.median(final):.2f}, "
+        f"worst {final.max():.1f}, above 60: {int((final > 60).sum())}; "
+        f"last 500-episode evaluation {np.mean(run.lengths[-1]):.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
