@@ -156,9 +156,9 @@ def train_sonql(
 def chunk_sizes(n_trials: int) -> list[int]:
     """Trials per worker task: 25 (5 for small runs, so two cores share them).
 
-    Chunks of 50 were measured on the same day: 441 s for 100 × 20,000 iterations against
-    471 s; kept at 25, so that the documented per-trial results stay reproducible (the
-    results depend on the chunking, see docs/results.md).
+    Chunks of 50 were no faster (torch's step: 266 s for 100 × 20,000 iterations against 259 s;
+    the compiled step's cost is per trial); kept at 25, so that the documented per-trial
+    results stay reproducible (the results depend on the chunking, see docs/results.md).
 
     Results depend on the chunking, which depends only on `n_trials`, never on `workers`.
     """
