@@ -130,14 +130,13 @@ int sonql_batch_step(int n_nets, int n_samples, int n_layers, const int *sizes,
                 for (int v = 0; v < NV; v++)
                     best[v] = a == 0 ? act[n_layers][0][v] : vmax(best[v], act[n_layers][0][v]);
             }
-            float flat_target[BLOCK] __attribute__((aligned(32)));
+            float *target_block = (float *)target;
             for (int k = 0; k < count; k++) {
                 int64_t s = base + rows[k];
                 float y = ((float *)best)[k] * gamma * (float)live[s] + reward[s];
-                flat_target[k] = y < target_low ? target_low : y > target_high ? target_high : y;
+                target_block[k] = y < target_low ? target_low : y > target_high ? target_high : y;
             }
-            for (int k = count; k < BLOCK; k++) flat_target[k] = 0.0f;
-            memcpy(target, flat_target, sizeof target);
+            for (int k = count; k < BLOCK; k++) target_block[k] = 0.0f;
 
             /* forward at (s, a), TD errors, back-propagation into the gradient sums */
             gather(inputs + base * in_width, in_width, rows, count, act[0]);

@@ -32,6 +32,7 @@ SOURCE = Path(__file__).with_name("batch_step.c")
 FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-fno-math-errno")
 MAX_UNITS = 64
 MAX_LAYERS = 3
+"""batch_step.c's MAX_UNITS and MAX_LAYERS: `supports` says no before the C side would."""
 
 
 def cache_dir() -> Path:

@@ -59,7 +59,9 @@ class SONQL:
             config.scale_action(config.actions()), dtype=torch.float32, device=self.device
         )
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
-        can_compile = config.update == "batch" and native.supports(self.weights)
+        can_compile = (  # asked only when wanted: the first ask builds the library
+            compiled is not False and config.update == "batch" and native.supports(self.weights)
+        )
         if compiled and not can_compile:
             raise ValueError(
                 "the compiled batch step needs update='batch', the CPU, float32 layers of at "
