@@ -48,6 +48,8 @@ def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every
     before = seen.last("telemetry").weights_version
     time.sleep(3.0)  # ≈ 50 samples published, plus ≈ 17 per second of restart (backlog: 1024)
     rig.start("learner")
+    # its liveliness token comes with the stream, before the restore is logged
+    wait_for(lambda: "restored " in rig.log("learner"), "the restore logged")
     restored = rig.log("learner").split("restored ", 1)[1].splitlines()[0]
     assert "from ckpt-" in restored
 
@@ -77,8 +79,12 @@ def test_learner_killed_daemon_misses_no_tick_restart_resumes_and_recovers_every
     assert len(acted & set(stamps)) >= 0.8 * len(stamps), "readings went unused"
     assert "no_weights" not in {t.mode for t in after}
     down = [t for t in after if not t.learner_alive]
-    assert down and all(t.weights_version == before for t in down)
-    wait_for(lambda: seen.last("telemetry").weights_version > before, "newer weights in use")
+    # The last good weights: weights the learner sent just before the kill may land after the
+    # version read at the kill, but before its token is seen gone (one link, in order).
+    assert down and down[0].weights_version >= before
+    last_good = down[0].weights_version
+    assert all(t.weights_version == last_good for t in down)
+    wait_for(lambda: seen.last("telemetry").weights_version > last_good, "newer weights in use")
     assert "old_version" not in str(seen.last("telemetry").rejections)
 
 
