@@ -49,6 +49,12 @@ class DofConfig(_Strict):
     update: Literal["batch", "sequential"] = "sequential"
     learning_rate: float = Field(0.1, gt=0, description="α per sample (summed TD error)")
     averaging: float = Field(0.0, ge=0, lt=1)
+    value_scale: float = Field(
+        1.0, gt=0, le=1, description="k: the network learns k·Q (see SONQLConfig.value_scale)"
+    )
+    mirror: bool = Field(
+        False, description="also learn from each sample's mirror image (-s, -a, r, -s')"
+    )
     pd_kp: float | None = Field(
         None, description="PD gain per unit image position; default plant_sim's tuned one"
     )
@@ -75,6 +81,8 @@ class DofConfig(_Strict):
             update=self.update,
             learning_rate=self.learning_rate,
             averaging=self.averaging,
+            value_scale=self.value_scale,
+            mirror=self.mirror,
         )
 
 

@@ -373,3 +373,61 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
             native.batch_step(
                 agent.weights, *wrong, agent.scaled_actions_np, c.gamma, c.target_range, 1e-3
             )
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
+def test_value_scale_k_shrinks_the_hidden_step_by_k_squared(compiled: bool) -> None:
+    """A network learning k·Q, started from the same weights with its output layer times k,
+    moves its output layer k times as far (it stays k times the other's) and its hidden
+    layer k² times as far: what keeps the tanh units out of saturation."""
+    k = 0.1
+    plain = filled(config(hidden=(6,), learning_rate=0.05), compiled=compiled)
+    scaled = filled(config(hidden=(6,), learning_rate=0.05, value_scale=k), compiled=compiled)
+    np.testing.assert_array_equal(scaled.db.reward, k * plain.db.reward.astype(np.float32))
+    with torch.no_grad():
+        scaled.weights[-1].mul_(k)
+    before = [[w.clone() for w in agent.weights] for agent in (plain, scaled)]
+    td_plain, td_scaled = plain.learn(), scaled.learn()
+    np.testing.assert_allclose(td_scaled, k**2 * td_plain, rtol=1e-4)
+    (hidden_p, out_p), (hidden_s, out_s) = (
+        [(w - w0).numpy() for w, w0 in zip(agent.weights, start, strict=True)]
+        for agent, start in zip((plain, scaled), before, strict=True)
+    )
+    ulps = 4e-7  # a few float32 ulps of weights of order one: the rounding of w - w0
+    assert np.abs(hidden_s).max() > 100 * ulps
+    np.testing.assert_allclose(out_s, k * out_p, rtol=1e-3, atol=ulps)
+    np.testing.assert_allclose(hidden_s, k**2 * hidden_p, rtol=1e-3, atol=ulps)
+
+
+def test_value_scale_scales_the_target_bound() -> None:
+    cfg = config(gamma=0.9, clip_targets=True, value_scale=0.1)
+    assert cfg.target_range == pytest.approx((-1.0, 1.0))
+
+
+def test_mirror_stores_the_mirror_image_unless_it_would_evict_the_sample() -> None:
+    cfg = SONQLConfig(
+        state_low=(-1.0, -1.0), state_high=(1.0, 1.0), action_low=-0.5, action_high=0.5,
+        n_actions=21, hidden=(6,), density=0.4, update="sequential", mirror=True,
+    )  # fmt: skip
+    agent = SONQL(cfg, seed=0)
+    far = agent.observe(
+        np.array([[0.8, -0.3]]), np.array([0.25]), np.array([0.0]),
+        np.array([[0.7, -0.2]]), np.zeros(1, bool),
+    )  # fmt: skip
+    db = agent.db
+    stored = db.key[0, db.valid[0]]
+    np.testing.assert_allclose(
+        sorted(map(tuple, stored.tolist())),
+        [(-0.8, 0.3, -0.5, 0.0), (0.8, -0.3, 0.5, 0.0)],
+        rtol=1e-6,
+    )
+    np.testing.assert_allclose(sorted(db.next_state[0, db.valid[0], 0]), [-0.7, 0.7], rtol=1e-6)
+    assert far[0] == 0
+    # Near the centre the mirror image lies within τ: the executed sample replaces it.
+    near = agent.observe(
+        np.array([[0.05, 0.0]]), np.array([0.025]), np.array([1.0]),
+        np.array([[0.0, 0.0]]), np.zeros(1, bool),
+    )  # fmt: skip
+    assert near[0] == 1
+    assert agent.db.sizes()[0] == 3
+    np.testing.assert_allclose(db.key[0, db.valid[0]][-1], [0.05, 0.0, 0.05, 1.0], rtol=1e-6)

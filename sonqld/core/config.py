@@ -59,6 +59,22 @@ class SONQLConfig(BaseModel):
         "[reward_low, reward_high] / (1 - γ): a target outside it is extrapolation error of "
         "the max over actions, and feeding it back makes Q and the weights grow without bound",
     )
+    value_scale: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=1.0,
+        description="k: the network learns k·Q (rewards are stored times k), not Q. The greedy "
+        "policy is the same function of Q; with the same per-sample α the output weights are k "
+        "times smaller, so the hidden layer's steps shrink by k² and its tanh units stop "
+        "saturating under large Q values (|Q| up to 1/(1 - γ))",
+    )
+    mirror: bool = Field(
+        default=False,
+        description="also store each sample's mirror image (-s, -a, r, -s') on the normalised "
+        "variables: for a task whose dynamics and reward are symmetric about the state's centre "
+        "(URIS yaw), so that the fitted Q is, and its greedy policy turns the same way for a "
+        "target on either side",
+    )
     td_clip: float | None = Field(
         default=None,
         gt=0.0,
@@ -93,10 +109,11 @@ class SONQLConfig(BaseModel):
 
     @property
     def target_range(self) -> tuple[float, float]:
-        """The range TD targets are clipped to: all reals unless `clip_targets`."""
+        """The range TD targets (of k·Q) are clipped to: all reals unless `clip_targets`."""
         if not self.clip_targets:
             return (-np.inf, np.inf)
-        return (self.reward_low / (1.0 - self.gamma), self.reward_high / (1.0 - self.gamma))
+        k = self.value_scale / (1.0 - self.gamma)
+        return (k * self.reward_low, k * self.reward_high)
 
     @property
     def error_bound(self) -> float:

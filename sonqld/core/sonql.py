@@ -14,6 +14,8 @@ yᵢ = rᵢ + γ · maxₐ' Q(s'ᵢ, a') (just rᵢ for a terminal transition):
   in α it is the same move (the sum of the per-sample gradients); it is one vectorised
   operation instead of one per sample.
 With `td_clip` κ, each error enters the gradient clipped to ±κ (the Huber loss) in both modes.
+With `value_scale` k the network fits k·Q (the rewards are stored times k); with `mirror` the
+database holds each sample's mirror image too. Both act in `observe`, before any update mode.
 """
 
 from __future__ import annotations
@@ -84,17 +86,22 @@ class SONQL:
         terminal: NDArray[np.bool_],
         seq: NDArray[np.int64] | None = None,
     ) -> NDArray[np.int64]:
-        """Store one executed transition per learner (raw units); returns samples evicted."""
+        """Store one executed transition per learner (raw units); returns samples evicted.
+
+        With `mirror`, its mirror image goes in first, so that where the two lie closer than τ
+        (near the centre) the executed transition is the one kept.
+        """
         c = self.config
-        return self.db.insert(
-            state=c.scale_state(state).astype(np.float32),
-            action=c.scale_action(action).astype(np.float32),
-            reward=np.asarray(reward, np.float32),
-            scaled_reward=c.scale_reward(reward).astype(np.float32),
-            next_state=c.scale_state(next_state).astype(np.float32),
-            terminal=np.asarray(terminal, bool),
-            seq=seq,
-        )
+        s = c.scale_state(state).astype(np.float32)
+        a = c.scale_action(action).astype(np.float32)
+        s_next = c.scale_state(next_state).astype(np.float32)
+        stored_reward = np.asarray(np.asarray(reward) * c.value_scale, np.float32)
+        key_reward = c.scale_reward(reward).astype(np.float32)
+        done = np.asarray(terminal, bool)
+        evicted = np.zeros(self.n_nets, np.int64)
+        if c.mirror:
+            evicted += self.db.insert(-s, -a, stored_reward, key_reward, -s_next, done, seq)
+        return evicted + self.db.insert(s, a, stored_reward, key_reward, s_next, done, seq)
 
     def learn(self) -> NDArray[np.float64]:
         """One learning iteration over every stored sample; returns the mean squared TD error."""
