@@ -1,7 +1,7 @@
 """Paper parity on URIS: SONQL learns each DOF within 400 ticks (2 simulated minutes).
 
 For every seed: on-line learning in deterministic lock-step (`sonqld.episode.learn`, exactly
-what plant, daemon and learner do over Zenoh in lock-step, `--sweeps` sweeps per sample),
+what plant, daemon and learner do over Zenoh in lock-step, the config's sweeps per sample),
 then the final weights act greedily for 400 samples on the same target motion (same plant
 seed), against the PD reference on that motion. Prints per-DOF figures, writes JSON and,
 with `--figures`, the paper's Fig. 7/8 (state→action maps) and Fig. 9 (six trials and their
@@ -51,12 +51,15 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         }.items()
         if v is not None
     }
+    sweeps = args.sweeps or base.learner.sweeps_per_sample
+    if sweeps is None:
+        raise SystemExit("the config's learner sweeps continuously: give --sweeps N")
     uris = UrisConfig()
     trials = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = trial_config(base, seed, overrides)
         t0 = time.perf_counter()
-        learnt = episode.learn(cfg, uris, seed, TICKS, args.sweeps)
+        learnt = episode.learn(cfg, uris, seed, TICKS, sweeps)
         greedy = episode.evaluate(cfg, uris, seed, TICKS, learnt.layers)
         pd = episode.pd_reference(uris, seed, TICKS)
         trial = {
@@ -101,7 +104,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         )
     return {
         "dof": args.dof,
-        "sweeps_per_sample": args.sweeps,
+        "sweeps_per_sample": sweeps,
         "overrides": overrides,
         "ticks": TICKS,
         "summary": summary,
@@ -165,7 +168,9 @@ def main() -> None:
     ap.add_argument("--config", type=Path, help="AppConfig (default deploy/config/uris-DOF.toml)")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--sweeps", type=int, default=5, help="sweeps per sample (lock-step)")
+    ap.add_argument(
+        "--sweeps", type=int, help="sweeps per sample (default: the config's sweeps_per_sample)"
+    )
     ap.add_argument("--density", type=float, help="override τ")
     ap.add_argument("--update", choices=["batch", "sequential"], help="override the update")
     ap.add_argument("--lr", type=float, help="override α")

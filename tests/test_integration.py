@@ -92,11 +92,11 @@ def test_demo_keeps_the_configs_learner_mode_unless_told_to_lock_step(tmp_path: 
     common = ["demo", "--config", str(conf), "--out", str(tmp_path)]
     scaled = demo_config(build_parser().parse_args(common), "tcp/127.0.0.1:7447")
     assert scaled.learner.sweeps_per_sample is None and not scaled.daemon.lock_step
-    stepped = demo_config(build_parser().parse_args([*common, "--lock-step", "3"]), "tcp/x:1")
-    assert stepped.learner.sweeps_per_sample == 3 and stepped.daemon.lock_step
+    stepped = demo_config(build_parser().parse_args([*common, "--lock-step", "4"]), "tcp/x:1")
+    assert stepped.learner.sweeps_per_sample == 4 and stepped.daemon.lock_step
     assert stepped.learner.publish_period == 0.0  # the lock-step daemon waits for every sample
     default = demo_config(build_parser().parse_args(["demo", "--out", str(tmp_path)]), "tcp/x:1")
-    assert default.learner.sweeps_per_sample == 5 and default.learner.publish_period == 0.1
+    assert default.learner.sweeps_per_sample == 3 and default.learner.publish_period == 0.1
 
 
 def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blind(
