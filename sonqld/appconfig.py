@@ -55,6 +55,9 @@ class DofConfig(_Strict):
     mirror: bool = Field(
         False, description="also learn from each sample's mirror image (-s, -a, r, -s')"
     )
+    clip_targets: bool = Field(
+        False, description="clip TD targets to what the bounded reward allows (SONQLConfig)"
+    )
     pd_kp: float | None = Field(
         None, description="PD gain per unit image position; default plant_sim's tuned one"
     )
@@ -83,6 +86,7 @@ class DofConfig(_Strict):
             averaging=self.averaging,
             value_scale=self.value_scale,
             mirror=self.mirror,
+            clip_targets=self.clip_targets,
         )
 
 
