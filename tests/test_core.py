@@ -371,7 +371,13 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
         wrong = [*args[:i], bad, *args[i + 1 :]]
         with pytest.raises(ValueError, match="the compiled step needs a C-contiguous"):
             native.batch_step(
-                agent.weights, *wrong, agent.scaled_actions_np, c.gamma, c.target_range, 1e-3
+                agent.weights,
+                *wrong,
+                agent.scaled_actions_np,
+                c.gamma,
+                c.target_range,
+                1e-3,
+                c.error_bound,
             )
 
 

@@ -72,8 +72,8 @@ class SONQLConfig(BaseModel):
         default=False,
         description="also store each sample's mirror image (-s, -a, r, -s') on the normalised "
         "variables: for a task whose dynamics and reward are symmetric about the state's centre "
-        "(URIS yaw), so that the fitted Q is, and its greedy policy turns the same way for a "
-        "target on either side",
+        "(URIS yaw), so that the fitted Q and its greedy policy are symmetric too (the same turn, "
+        "mirrored, for a target on either side)",
     )
     td_clip: float | None = Field(
         default=None,
@@ -112,8 +112,8 @@ class SONQLConfig(BaseModel):
         """The range TD targets (of k·Q) are clipped to: all reals unless `clip_targets`."""
         if not self.clip_targets:
             return (-np.inf, np.inf)
-        k = self.value_scale / (1.0 - self.gamma)
-        return (k * self.reward_low, k * self.reward_high)
+        bound = self.value_scale / (1.0 - self.gamma)
+        return (bound * self.reward_low, bound * self.reward_high)
 
     @property
     def error_bound(self) -> float:

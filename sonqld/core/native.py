@@ -138,7 +138,7 @@ def batch_step(
     gamma: float,
     target_range: tuple[float, float],
     learning_rate: float,
-    error_bound: float = np.inf,
+    error_bound: float,
 ) -> NDArray[np.float32]:
     """`SONQL._step` in place on `weights`; returns the TD errors (zero where not valid,
     unclipped: `error_bound` bounds them in the gradient only)."""
