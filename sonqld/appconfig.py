@@ -58,6 +58,9 @@ class DofConfig(_Strict):
     clip_targets: bool = Field(
         False, description="clip TD targets to what the bounded reward allows (SONQLConfig)"
     )
+    action_gap: float = Field(
+        0.0, ge=0, lt=1, description="β: advantage learning's target (SONQLConfig.action_gap)"
+    )
     pd_kp: float | None = Field(
         None, description="PD gain per unit image position; default plant_sim's tuned one"
     )
@@ -87,6 +90,7 @@ class DofConfig(_Strict):
             value_scale=self.value_scale,
             mirror=self.mirror,
             clip_targets=self.clip_targets,
+            action_gap=self.action_gap,
         )
 
 

@@ -437,3 +437,34 @@ def test_mirror_stores_the_mirror_image_unless_it_would_evict_the_sample() -> No
     assert near[0] == 1
     assert agent.db.sizes()[0] == 3
     np.testing.assert_allclose(db.key[0, db.valid[0]][-1], [0.05, 0.0, 0.05, 1.0], rtol=1e-6)
+
+
+def test_action_gap_lowers_each_target_by_beta_times_the_greedy_actions_lead() -> None:
+    """Advantage learning's target: y − β (maxₐ' Q(s, a') − Q(s, a)), with the weights as they
+    are before the step; the TD error the sweep reports is against that target."""
+    beta = 0.25
+    errors = {}
+    for gap in (0.0, beta):
+        cfg = config(update="sequential", hidden=(6,), gamma=0.9, action_gap=gap)
+        agent = SONQL(cfg, seed=3)
+        s, s_next = np.array([[-0.5, 0.01]]), np.array([[-0.45, 0.02]])
+        agent.observe(s, np.array([-1.0]), np.array([1.0]), s_next, np.zeros(1, bool))
+        layers = agent.online_layers()
+        scaled_s = cfg.scale_state(s[0]).astype(np.float32)
+        q_here = q_values(layers, scaled_s, agent.scaled_actions_np)
+        q_next = q_values(
+            layers, cfg.scale_state(s_next[0]).astype(np.float32), agent.scaled_actions_np
+        )
+        executed = q_here[0]  # action -1.0 is the first of the three
+        lead = q_here.max() - executed
+        assert lead > 1e-3, "the executed action must not be the greedy one for this check"
+        target = 1.0 + 0.9 * q_next.max() - gap * lead
+        errors[gap] = (float(agent.learn()[0]), float((executed - target) ** 2))
+    for gap, (reported, expected) in errors.items():
+        assert reported == pytest.approx(expected, rel=1e-4), gap
+    assert errors[beta][0] != pytest.approx(errors[0.0][0], rel=1e-3)
+
+
+def test_action_gap_needs_the_sequential_update() -> None:
+    with pytest.raises(ValidationError, match="action_gap needs update='sequential'"):
+        config(update="batch", action_gap=0.25)

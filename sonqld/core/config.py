@@ -75,6 +75,15 @@ class SONQLConfig(BaseModel):
         "(URIS yaw), so that the fitted Q and its greedy policy are symmetric too (the same turn, "
         "mirrored, for a target on either side)",
     )
+    action_gap: float = Field(
+        default=0.0,
+        ge=0.0,
+        lt=1.0,
+        description="β of advantage learning (Baird 1999; Bellemare et al. 2016): each target "
+        "is lowered by β (maxₐ' Q(s, a') − Q(s, a)), so that the actions the greedy one beats "
+        "lose value and the gap between them grows; an approximation error then changes the "
+        "greedy action less often. 0: the paper's Q-learning target. Sequential update only",
+    )
     td_clip: float | None = Field(
         default=None,
         gt=0.0,
@@ -103,6 +112,8 @@ class SONQLConfig(BaseModel):
             raise ValueError(
                 f"reward_low {self.reward_low} must be below reward_high {self.reward_high}"
             )
+        if self.action_gap > 0.0 and self.update != "sequential":
+            raise ValueError("action_gap needs update='sequential' (the batch step has no gap)")
         if any(width < 1 for width in self.hidden):
             raise ValueError(f"hidden layer widths must be >= 1, got {list(self.hidden)}")
         return self

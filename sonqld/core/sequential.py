@@ -47,17 +47,16 @@ def _forward(weights, t, x, activations):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True)
-def _best_next(weights, t, next_input, scaled_actions, activations, base):  # type: ignore[no-untyped-def]
-    """maxₐ Q(s', a) over the discretised actions, next_input = [s', 1].
+def _best(weights, t, state, n_state, scaled_actions, activations, base):  # type: ignore[no-untyped-def]
+    """maxₐ Q(s, a) over the discretised actions, s = state[:n_state].
 
     The first layer's state and bias part is computed once; each action only adds its column.
     """
     w0 = weights[0]
-    n_state = next_input.size - 1
     for o in range(w0.shape[2]):
         z = np.float32(0.0)
         for i in range(n_state):
-            z += next_input[i] * w0[t, i, o]
+            z += state[i] * w0[t, i, o]
         base[o] = z + w0[t, n_state + 1, o]
     best = -np.inf
     for k in range(scaled_actions.size):
@@ -82,6 +81,7 @@ def _sweep_one(  # type: ignore[no-untyped-def]
     scaled_actions,
     alpha,
     gamma,
+    gap,
     clip,
     td,
     activations,
@@ -91,13 +91,19 @@ def _sweep_one(  # type: ignore[no-untyped-def]
 ):
     """Learner t's sweep over samples order[t, :sizes[t]] (see `sequential_sweep`)."""
     n_layers = len(weights)
+    n_state = next_inputs.shape[2] - 1
     x = xs[t]
     base = bases[t]
     for j in range(sizes[t]):
         n = order[t, j]
-        best = _best_next(weights, t, next_inputs[t, n], scaled_actions, activations, base)
-        target = min(max(reward[t, n] + gamma * best * live[t, n], clip[0]), clip[1])
+        best = _best(weights, t, next_inputs[t, n], n_state, scaled_actions, activations, base)
+        target = reward[t, n] + gamma * best * live[t, n]
         x[:] = inputs[t, n]
+        if gap > 0.0:
+            here = _best(weights, t, x, n_state, scaled_actions, activations, base)
+            q = _forward(weights, t, x, activations)
+            target -= gap * (here - q)
+        target = min(max(target, clip[0]), clip[1])
         error = _forward(weights, t, x, activations) - target
         td[t, n] = error
         deltas[n_layers - 1][t, 0] = min(max(error, -clip[2]), clip[2])
@@ -119,25 +125,25 @@ def _sweep_one(  # type: ignore[no-untyped-def]
 
 @njit(cache=True)
 def _serial(  # type: ignore[no-untyped-def]
-    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap, clip,
     td, a, d, xs, b,
 ):  # fmt: skip
     for t in range(inputs.shape[0]):
         _sweep_one(
-            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
-            td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap,
+            clip, td, a, d, xs, b,
         )  # fmt: skip
 
 
 @njit(parallel=True, cache=True)
 def _parallel(  # type: ignore[no-untyped-def]
-    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
+    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap, clip,
     td, a, d, xs, b,
 ):  # fmt: skip
     for t in prange(inputs.shape[0]):
         _sweep_one(
-            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, clip,
-            td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap,
+            clip, td, a, d, xs, b,
         )  # fmt: skip
 
 
@@ -156,6 +162,7 @@ def sequential_sweep(
     parallel: bool = False,
     target_range: tuple[float, float] = (-np.inf, np.inf),
     error_bound: float = np.inf,
+    action_gap: float = 0.0,
 ) -> None:
     """One sequential sweep for every learner t, visiting samples order[t, :sizes[t]].
 
@@ -178,7 +185,7 @@ def sequential_sweep(
     try:
         kernel(
             weights, inputs, next_inputs, reward, live, order, sizes, scaled_actions,
-            np.float32(alpha), np.float32(gamma),
+            np.float32(alpha), np.float32(gamma), np.float32(action_gap),
             # clip: (lowest target, highest target, largest |error| in the gradient)
             (np.float32(target_range[0]), np.float32(target_range[1]), np.float32(error_bound)),
             td, activations, deltas, xs, bases,

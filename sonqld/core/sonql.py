@@ -218,6 +218,7 @@ class SONQL:
             parallel=self.n_nets > 1,
             target_range=self.config.target_range,
             error_bound=self.config.error_bound,
+            action_gap=self.config.action_gap,
         )
         return td, valid
 
