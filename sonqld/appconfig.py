@@ -102,6 +102,17 @@ class WallConfig(_Strict):
     margin: float = Field(0.45, ge=0, description="m: closer to the wall than this, guard")
 
 
+class LostConfig(_Strict):
+    """The fixed "do not surge blind" behaviour, above the learnt one in priority.
+
+    A lost target gives no distance: its X state reads as the edge it was last seen on, which
+    for a target that left the image sideways is either edge by chance. The PD reference stops
+    surging then; with this on, so does the learnt X (the yaw still turns to find it).
+    """
+
+    enabled: bool = True
+
+
 class RealtimeConfig(_Strict):
     """Scheduling of the daemon process (threads started after it inherit it, zenoh's too)."""
 
@@ -181,6 +192,7 @@ class AppConfig(_Strict):
     state: StateConfig = StateConfig()
     reward: RewardConfig = RewardConfig()
     wall: WallConfig = WallConfig()
+    lost: LostConfig = LostConfig()
     daemon: DaemonConfig = DaemonConfig()
     learner: LearnerConfig = LearnerConfig()
     zenoh: ZenohConfig = ZenohConfig()

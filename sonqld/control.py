@@ -4,9 +4,9 @@ A tick is two halves so that a deterministic lock-step run can wait between them
 weights trained on the tick's sample (`sonqld.daemon` does the waiting, never this class):
 - `sense(reading)`: phases 1-2 of the paper for every learnt DOF: the state, the reward of the
   transition that ended here, and the learning sample (s, executed a, r, s') to publish;
-- `act(lateness)`: phase 4: the behaviours' set-points by priority (the wall guard over the
-  learnt or held DOF controllers), the velocity command and one telemetry message per learnt
-  DOF.
+- `act(lateness)`: phase 4: the behaviours' set-points by priority (the wall and lost-target
+  guards over the learnt or held DOF controllers), the velocity command and one telemetry
+  message per learnt DOF.
 `stale(...)` replaces both when no valid reading came for too long: zero velocity, no sample,
 and the next sample only from the next two consecutive valid readings.
 Weights are validated by `check_weights` (any thread) and swapped in by `install_weights`
@@ -206,7 +206,7 @@ class Controller:
         assert self.reading is not None and self.detection is not None, "act before sense"
         proposed = {dof: self._propose(dof) for dof in Dof}
         executed = dict(proposed)
-        guarded = self._wall_guard(executed)
+        guarded = self._wall_guard(executed) or self._lost_guard(executed)
         for dof, slot in self.learnt.items():
             slot.proposed, slot.executed = proposed[dof], executed[dof]
         tick, stamp = self.tick, self.reading.stamp
@@ -248,21 +248,29 @@ class Controller:
         q = q_values(slot.layers, s, slot.scaled_actions)
         return float(slot.actions[epsilon_greedy_one(q, slot.epsilon, self.rng)])
 
-    def _wall_guard(self, setpoints: dict[Dof, float]) -> bool:
-        """Near the tank wall and facing it, no forward surge. True if it overrode."""
+    def _wall_guard(self, setpoints: dict[Dof, float]) -> str:
+        """Near the tank wall and facing it, no forward surge; the reason it overrode, or ""."""
         wall, pose = self.cfg.wall, self.reading.pose if self.reading else None
         if not wall.enabled or pose is None or setpoints[Dof.X] <= 0.0:
-            return False
+            return ""
         r = math.hypot(pose.x, pose.y)
         facing_out = math.cos(pose.yaw - math.atan2(pose.y, pose.x)) > 0.0
         if r < wall.tank_radius - wall.margin or not facing_out:
-            return False
+            return ""
         setpoints[Dof.X] = 0.0
-        return True
+        return "wall guard: stopped surging towards the tank wall"
 
-    def _mode(self, dof: Dof, slot: _Learnt, guarded: bool) -> tuple[str, str]:
+    def _lost_guard(self, setpoints: dict[Dof, float]) -> str:
+        """Target lost, no surge; the reason it overrode, or "" if it did not."""
+        assert self.detection is not None
+        if not self.cfg.lost.enabled or self.detection.visible or setpoints[Dof.X] == 0.0:
+            return ""
+        setpoints[Dof.X] = 0.0
+        return "target lost: stopped surging until it is seen again"
+
+    def _mode(self, dof: Dof, slot: _Learnt, guarded: str) -> tuple[str, str]:
         if guarded and dof is Dof.X:
-            return "override", "wall guard: stopped surging towards the tank wall"
+            return "override", guarded
         if slot.layers is None:
             return "no_weights", "no weights from a learner yet: random actions"
         mode = "learning" if slot.epsilon > 0 else "greedy"

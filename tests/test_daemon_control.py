@@ -158,6 +158,29 @@ def test_wall_guard_overrides_forward_surge_and_the_sample_keeps_what_ran() -> N
     assert ctl.act(0.0).command.setpoints["x"] == pytest.approx(0.3)
 
 
+@pytest.mark.parametrize("enabled", [True, False])
+def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: bool) -> None:
+    cfg = AppConfig(
+        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()},
+        daemon={"seed": 1},
+        lost={"enabled": enabled},
+    )
+    ctl = Controller(cfg)
+    assert install(ctl, Dof.X, weights_favouring(cfg, Dof.X, 1.0))
+    ctl.learnt[Dof.X].epsilon = 0.0
+    ctl.sense(reading(0, x=-1.0, visible=False))
+    d = ctl.act(0.0)
+    t = d.telemetry[Dof.X]
+    assert t.proposed_action == pytest.approx(0.3)
+    if enabled:
+        assert t.mode == "override" and "target lost" in t.reason
+        assert d.command.setpoints["x"] == 0.0 == t.executed_action
+    else:
+        assert t.mode == "greedy" and d.command.setpoints["x"] == pytest.approx(0.3)
+    ctl.sense(reading(1, x=0.5))  # seen again: the learnt surge is back
+    assert ctl.act(0.0).command.setpoints["x"] == pytest.approx(0.3)
+
+
 def test_stale_sensor_stops_and_breaks_the_transition() -> None:
     ctl = Controller(config())
     ctl.sense(reading(0))
