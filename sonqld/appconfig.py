@@ -45,6 +45,14 @@ class DofConfig(_Strict):
     hidden: tuple[int, ...] = Field((6,), min_length=1, max_length=2)
     gamma: float = Field(0.9, ge=0, lt=1)
     epsilon: float = Field(0.3, ge=0, le=1)
+    explore_hold: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="ticks each random action is held for (the paper: 1); runs start so that a "
+        "share ε of all actions stays random. A plant slower than one tick barely feels a "
+        "one-tick random action, so its effect is hard to learn",
+    )
     density: float = Field(0.3, gt=0, description="τ on normalised (s, a, r)")
     update: Literal["batch", "sequential"] = "sequential"
     learning_rate: float = Field(0.1, gt=0, description="α per sample (summed TD error)")

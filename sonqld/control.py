@@ -33,7 +33,7 @@ from schemas import LearningSample, SensorReading, Telemetry, VelocityCommand, W
 from sonqld.appconfig import AppConfig
 from sonqld.core import Layers, q_values
 from sonqld.core.config import SONQLConfig
-from sonqld.core.policy import epsilon_greedy_one
+from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 
 AVERAGE_WINDOW = 20
 MAX_WEIGHT = 1e6
@@ -71,6 +71,8 @@ class _Learnt:
 
     config: SONQLConfig
     epsilon: float
+    hold: int
+    """Ticks each random action is held for (`DofConfig.explore_hold`)."""
     actions: NDArray[np.float64]
     scaled_actions: NDArray[np.float64]
     layers: Layers | None = None
@@ -85,6 +87,8 @@ class _Learnt:
     rewards: deque[float] = field(default_factory=lambda: deque(maxlen=AVERAGE_WINDOW))
     proposed: float | None = None
     executed: float | None = None
+    held: int = 0
+    """Ticks the current random action has still to be held."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +120,7 @@ class Controller:
             self.learnt[dof] = _Learnt(
                 config=sc,
                 epsilon=sc.epsilon,
+                hold=cfg.dof(dof).explore_hold,
                 actions=sc.actions(),
                 scaled_actions=sc.scale_action(sc.actions()),
             )
@@ -243,10 +248,16 @@ class Controller:
             return 0.0 if mode == "zero" else self._pd.act(dof, self.detection)
         if slot.layers is None:  # nothing learnt yet: explore
             return float(slot.actions[self.rng.integers(slot.actions.size)])
+        if slot.held > 0 and slot.epsilon > 0.0 and slot.proposed is not None:
+            slot.held -= 1
+            return slot.proposed
         assert slot.state is not None
         s = slot.config.scale_state(np.asarray(slot.state))
         q = q_values(slot.layers, s, slot.scaled_actions)
-        return float(slot.actions[epsilon_greedy_one(q, slot.epsilon, self.rng)])
+        start = run_start_probability(slot.epsilon, slot.hold)
+        choice, random = epsilon_greedy_one(q, start, self.rng)
+        slot.held = slot.hold - 1 if random else 0
+        return float(slot.actions[choice])
 
     def _wall_guard(self, setpoints: dict[Dof, float]) -> str:
         """Near the tank wall and facing it, no forward surge; the reason it overrode, or ""."""

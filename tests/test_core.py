@@ -254,7 +254,7 @@ def test_the_one_state_choice_draws_exactly_as_the_batched_one() -> None:
     batched, scalar = np.random.default_rng(7), np.random.default_rng(7)
     for _ in range(2000):
         q = q_rng.normal(size=21).astype(np.float32)
-        assert epsilon_greedy_one(q, 0.3, scalar) == epsilon_greedy(q[None], 0.3, batched)[0]
+        assert epsilon_greedy_one(q, 0.3, scalar)[0] == epsilon_greedy(q[None], 0.3, batched)[0]
     assert scalar.random() == batched.random()
 
 

@@ -181,6 +181,36 @@ def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: b
     assert ctl.act(0.0).command.setpoints["x"] == pytest.approx(0.3)
 
 
+@pytest.mark.parametrize("hold", [1, 3])
+def test_random_actions_are_held_for_explore_hold_ticks_and_stay_a_share_epsilon(
+    hold: int,
+) -> None:
+    cfg = AppConfig(
+        dofs={Dof.YAW: DofConfig(explore_hold=hold), Dof.X: DofConfig(controller="pd")},
+        daemon={"seed": 1},
+    )
+    ctl = Controller(cfg)
+    assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, 1.0))  # greedy: +0.5
+    proposed = []
+    for seq in range(6000):
+        ctl.sense(reading(seq))
+        proposed.append(ctl.act(0.0).telemetry[Dof.YAW].proposed_action)
+    values = np.array(proposed)
+    random = ~np.isclose(values, 0.5)
+    # A share ε of all actions is random (less the 1 in 21 random picks of the greedy one).
+    assert random.mean() == pytest.approx(0.3 * 20 / 21, abs=0.03)
+    runs, start = [], None  # maximal runs of one random value
+    for i in range(1, len(values)):
+        if start is None and random[i]:
+            start = i
+        elif start is not None and values[i] != values[start]:
+            runs.append(i - start)
+            start = i if random[i] else None
+    assert len(runs) > 300
+    if hold > 1:
+        assert all(n % hold == 0 for n in runs), runs[:20]
+
+
 def test_stale_sensor_stops_and_breaks_the_transition() -> None:
     ctl = Controller(config())
     ctl.sense(reading(0))

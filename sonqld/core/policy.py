@@ -26,13 +26,22 @@ def epsilon_greedy(
     return np.where(explore, random_choice, choice)
 
 
-def epsilon_greedy_one(q: NDArray[np.floating], epsilon: float, rng: np.random.Generator) -> int:
-    """`epsilon_greedy` for one state's q (A,): the same draws from `rng`, so the same choices
-    and the same stream after, in scalar calls (≈ 7 µs against ≈ 40: the daemon's tick)."""
+def epsilon_greedy_one(
+    q: NDArray[np.floating], epsilon: float, rng: np.random.Generator
+) -> tuple[int, bool]:
+    """`epsilon_greedy` for one state's q (A,), and whether the choice was the random one: the
+    same draws from `rng`, so the same choices and the same stream after, in scalar calls
+    (≈ 7 µs against ≈ 40: the daemon's tick)."""
     best = int(np.argmax(q))
     explore = rng.random() < epsilon
     random_choice = int(rng.integers(0, q.shape[-1]))
-    return random_choice if explore else best
+    return (random_choice, True) if explore else (best, False)
+
+
+def run_start_probability(epsilon: float, hold: int) -> float:
+    """The chance per free tick to start a run of `hold` random actions that makes a share ε
+    of all actions random: ε / (hold − ε (hold − 1)); ε itself for runs of one."""
+    return epsilon / (hold - epsilon * (hold - 1))
 
 
 def nearest_action(
