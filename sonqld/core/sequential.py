@@ -1,11 +1,11 @@
 """The paper's sequential update: one back-propagation step per stored sample, compiled.
 
 A sweep visits each learner's samples in its own random order and takes one gradient step of
-α on ½ (Q(s, a) − y)² per sample, the target y = r + γ · maxₐ' Q(s', a') computed with the
-weights as they are at that moment. Each step touches a few hundred numbers, so in torch the
-per-call overhead (≈25 calls a step) would dominate by two orders of magnitude; this is the same
-arithmetic as `SONQL._step` on one sample, written as scalar loops for numba, in place on the
-augmented weights (see `torch_network.augment`).
+α on ½ (Q(s, a) − y)² per sample, the target y = r + γ · maxₐ' Q(s', a') (less the action
+gap's term, if any) computed with the weights as they are at that moment. Each step touches a
+few hundred numbers, so in torch the per-call overhead (≈25 calls a step) would dominate by
+two orders of magnitude; this is the same arithmetic as `SONQL._step` on one sample, written as
+scalar loops for numba, in place on the augmented weights (see `torch_network.augment`).
 
 The weights and the work buffers are passed as tuples of arrays (homogeneous tuples compile to
 plain pointers; a numba typed List costs a helper call and reference counting per access, and
@@ -99,12 +99,14 @@ def _sweep_one(  # type: ignore[no-untyped-def]
         best = _best(weights, t, next_inputs[t, n], n_state, scaled_actions, activations, base)
         target = reward[t, n] + gamma * best * live[t, n]
         x[:] = inputs[t, n]
+        best_here = np.float32(0.0)
         if gap > 0.0:
-            here = _best(weights, t, x, n_state, scaled_actions, activations, base)
-            q = _forward(weights, t, x, activations)
-            target -= gap * (here - q)
+            best_here = _best(weights, t, x, n_state, scaled_actions, activations, base)
+        q = _forward(weights, t, x, activations)  # after _best: the step needs its activations
+        if gap > 0.0:
+            target -= gap * (best_here - q)
         target = min(max(target, clip[0]), clip[1])
-        error = _forward(weights, t, x, activations) - target
+        error = q - target
         td[t, n] = error
         deltas[n_layers - 1][t, 0] = min(max(error, -clip[2]), clip[2])
         for layer in range(n_layers - 1, -1, -1):
@@ -169,8 +171,10 @@ def sequential_sweep(
     weights: the augmented layers (T, in + 1, out), updated in place. inputs (T, N, S + 2) =
     [s, a, 1]; next_inputs (T, N, S + 1) = [s', 1]. Writes each sample's TD error (Q − y,
     before its step) into td (T, N). `parallel` runs the learners on numba's thread pool.
-    Each target y is clipped to `target_range` (see `SONQLConfig.clip_targets`), each error to
-    ±`error_bound` in the gradient (`SONQLConfig.td_clip`).
+    With `action_gap` β each target is lowered by β (maxₐ Q(s, a) − Q(s, a)) first
+    (`SONQLConfig.action_gap`). Each target y is clipped to `target_range` (see
+    `SONQLConfig.clip_targets`), each error to ±`error_bound` in the gradient
+    (`SONQLConfig.td_clip`).
     """
     n_nets = inputs.shape[0]
     activations = tuple(np.empty((n_nets, w.shape[2]), np.float32) for w in weights)
