@@ -161,10 +161,10 @@ def sequential_sweep(
     alpha: float,
     gamma: float,
     td: F32,
-    parallel: bool = False,
-    target_range: tuple[float, float] = (-np.inf, np.inf),
-    error_bound: float = np.inf,
-    action_gap: float = 0.0,
+    parallel: bool,
+    target_range: tuple[float, float],
+    error_bound: float,
+    action_gap: float,
 ) -> None:
     """One sequential sweep for every learner t, visiting samples order[t, :sizes[t]].
 

@@ -14,6 +14,8 @@ yᵢ = rᵢ + γ · maxₐ' Q(s'ᵢ, a') (just rᵢ for a terminal transition):
   in α it is the same move (the sum of the per-sample gradients); it is one vectorised
   operation instead of one per sample.
 With `td_clip` κ, each error enters the gradient clipped to ±κ (the Huber loss) in both modes.
+With `action_gap` β (sequential only) each target is advantage learning's,
+yᵢ − β (maxₐ Q(sᵢ, a) − Q(sᵢ, aᵢ)).
 With `value_scale` k the network fits k·Q (the rewards are stored times k); with `mirror` the
 database holds each sample's mirror image too. Both act in `observe`, before any update mode.
 """
