@@ -54,6 +54,13 @@ class DofConfig(_Strict):
         "one-tick random action, so its effect is hard to learn",
     )
     density: float = Field(0.3, gt=0, description="τ on normalised (s, a, r)")
+    learn_lost: bool = Field(
+        True,
+        description="learn from transitions that start or end with the target unseen (the "
+        "paper: every transition). The camera reports a lost target at the edge of its last "
+        "sign, a placeholder rather than the DOF's state; and on x the lost-target guard, not "
+        "the learnt policy, drives the surge while it is lost",
+    )
     update: Literal["batch", "sequential"] = "sequential"
     learning_rate: float = Field(0.1, gt=0, description="α per sample (summed TD error)")
     averaging: float = Field(0.0, ge=0, lt=1)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -83,6 +83,10 @@ class _Learnt:
     seq: int = 0
     state: tuple[float, float] | None = None
     """The state of the current reading, once sensed; the s of the next sample."""
+    seen: bool = False
+    """Whether the target was visible in that reading."""
+    learn_lost: bool = True
+    """Publish samples that start or end with the target unseen (`DofConfig.learn_lost`)."""
     reward: float | None = None
     rewards: deque[float] = field(default_factory=lambda: deque(maxlen=AVERAGE_WINDOW))
     proposed: float | None = None
@@ -121,6 +125,7 @@ class Controller:
                 config=sc,
                 epsilon=sc.epsilon,
                 hold=cfg.dof(dof).explore_hold,
+                learn_lost=cfg.dof(dof).learn_lost,
                 actions=sc.actions(),
                 scaled_actions=sc.scale_action(sc.actions()),
             )
@@ -160,9 +165,9 @@ class Controller:
         for slot in self.learnt.values():
             slot.floor = 0
 
-    def weights_cover(self, stamp: float) -> bool:
-        """Every learnt DOF acts on weights trained on the sample stamped `stamp` or later."""
-        return all(s.weights_stamp >= stamp for s in self.learnt.values())
+    def weights_cover(self, stamp: float, dofs: Iterable[Dof]) -> bool:
+        """Each of `dofs` acts on weights trained on the sample stamped `stamp` or later."""
+        return all(self.learnt[d].weights_stamp >= stamp for d in dofs)
 
     # -- the tick ------------------------------------------------------------------------
 
@@ -176,7 +181,11 @@ class Controller:
         return True
 
     def sense(self, reading: SensorReading) -> dict[Dof, LearningSample]:
-        """Phases 1-2: new states and rewards; the finished transition of each learnt DOF."""
+        """Phases 1-2: new states and rewards; the finished transition of each learnt DOF.
+
+        A DOF with `learn_lost` off gets no sample for a transition with the target unseen
+        at either end (its reward still counts in the average).
+        """
         self.last_seq, self.reading, self.stale_reason = reading.seq, reading, ""
         det = Detection(
             visible=reading.target_visible,
@@ -190,20 +199,21 @@ class Controller:
             s_next = state(det, dof, self.cfg.state, ego)
             r = reward(det.position[dof.axis], det.visible, self.cfg.reward)
             if slot.state is not None and slot.executed is not None:
-                # What the plant says it ran is what was executed (saturation, time-outs).
-                executed = reading.applied_setpoints.get(dof.value, slot.executed)
-                samples[dof] = LearningSample(
-                    seq=slot.seq,
-                    stamp=reading.stamp,
-                    state=list(slot.state),
-                    action=executed,
-                    reward=r,
-                    next_state=list(s_next),
-                )
-                slot.seq += 1
                 slot.reward = r
                 slot.rewards.append(r)
-            slot.state = s_next
+                if slot.learn_lost or (slot.seen and det.visible):
+                    # What the plant says it ran is what was executed (saturation, time-outs).
+                    executed = reading.applied_setpoints.get(dof.value, slot.executed)
+                    samples[dof] = LearningSample(
+                        seq=slot.seq,
+                        stamp=reading.stamp,
+                        state=list(slot.state),
+                        action=executed,
+                        reward=r,
+                        next_state=list(s_next),
+                    )
+                    slot.seq += 1
+            slot.state, slot.seen = s_next, det.visible
         return samples
 
     def act(self, lateness: float) -> Decision:

@@ -198,8 +198,9 @@ class Daemon:
             d: session.declare_publisher(stream_key(s, StreamTopic.TELEMETRY))
             for d, s in self.streams.items()
         }
-        self._pending: tuple[float, float] | None = None
-        """Lock-step: (reading arrival, sample stamp) of a tick waiting for its weights."""
+        self._pending: tuple[float, float, frozenset[Dof]] | None = None
+        """Lock-step: (reading arrival, sample stamp, the DOFs with a sample) of a tick
+        waiting for its weights."""
         self._pending_timer: asyncio.TimerHandle | None = None
         self._watchdog: asyncio.TimerHandle | None = None
         self._published: dict[Dof, float] = {}
@@ -390,7 +391,7 @@ class Daemon:
         if not self.ctl.install_weights(dof, layers, version, stamp):
             return
         self._published.setdefault(dof, published)
-        if self._pending is not None and self.ctl.weights_cover(self._pending[1]):
+        if self._pending is not None and self.ctl.weights_cover(*self._pending[1:]):
             self._finish()
 
     def on_reading(self, reading: SensorReading, arrival: float, source: str = "") -> None:
@@ -408,7 +409,7 @@ class Daemon:
             self._stale_since = None
         samples = self.ctl.sense(reading)
         if self._clocked:  # command first: the samples are not on the latency path
-            self._pending = (arrival, reading.stamp)
+            self._pending = (arrival, reading.stamp, frozenset(samples))
             self._finish()
             for dof, s in samples.items():
                 self._samples[dof].put(encode(s))
@@ -416,8 +417,8 @@ class Daemon:
         for dof, s in samples.items():
             self._samples[dof].put(encode(s))
         self.metrics.tick(start, start - arrival)
-        self._pending = (arrival, reading.stamp)
-        if self.cfg.daemon.lock_step and samples and not self.ctl.weights_cover(reading.stamp):
+        self._pending = (arrival, reading.stamp, frozenset(samples))
+        if self.cfg.daemon.lock_step and not self.ctl.weights_cover(*self._pending[1:]):
             self._disarm_watchdog()
             self._pending_timer = self.loop.call_later(
                 self.cfg.daemon.lock_step_timeout, self._finish
@@ -428,7 +429,7 @@ class Daemon:
     def _finish(self) -> None:
         """Second half of a tick: act, command, then telemetry (off the critical path)."""
         assert self._pending is not None
-        arrival, _ = self._pending
+        arrival = self._pending[0]
         self._pending = None
         if self._pending_timer is not None:
             self._pending_timer.cancel()

@@ -246,11 +246,33 @@ def test_average_reward_over_the_last_20() -> None:
 def test_lock_step_waits_for_weights_covering_the_sample() -> None:
     cfg = config()
     ctl = Controller(cfg)
-    assert not ctl.weights_cover(0.3)
+    both = (Dof.X, Dof.YAW)
+    assert not ctl.weights_cover(0.3, both)
     w = weights_favouring(cfg, Dof.YAW, 1.0).model_copy(update={"stamp": 0.3})
     install(ctl, Dof.YAW, w)
     install(ctl, Dof.X, weights_favouring(cfg, Dof.X, 1.0).model_copy(update={"stamp": 0.6}))
-    assert ctl.weights_cover(0.3) and not ctl.weights_cover(0.6)
+    assert ctl.weights_cover(0.3, both) and not ctl.weights_cover(0.6, both)
+    # A DOF that sent no sample this tick (learn_lost off, target unseen) is not waited for.
+    assert ctl.weights_cover(0.6, [Dof.X]) and ctl.weights_cover(0.9, [])
+
+
+def test_without_learn_lost_transitions_touching_an_unseen_target_are_not_sampled() -> None:
+    cfg = AppConfig(
+        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig(learn_lost=False)}, daemon={"seed": 1}
+    )
+    ctl = Controller(cfg)
+    seen = [True, True, False, False, True, True]
+    sampled: dict[Dof, list[int]] = {Dof.X: [], Dof.YAW: []}
+    for seq, visible in enumerate(seen):
+        for dof, s in ctl.sense(reading(seq, visible=visible)).items():
+            sampled[dof].append(s.seq)
+            assert s.stamp == pytest.approx(0.3 * seq)
+        d = ctl.act(0.0)
+    # Transitions 0→1 and 4→5 are seen at both ends; yaw (the default) learns all five.
+    assert sampled[Dof.X] == [0, 1] and ctl.learnt[Dof.X].seq == 2
+    assert sampled[Dof.YAW] == [0, 1, 2, 3, 4]
+    # The unlearnt transitions' rewards (lost: -1) still count in the average.
+    assert d.telemetry[Dof.X].avg_reward_20 == pytest.approx((1 - 1 - 1 + 1 + 1) / 5)
 
 
 def test_the_control_loop_and_the_dashboard_never_import_torch() -> None:
