@@ -8,6 +8,7 @@ teardown.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import signal
 import subprocess
@@ -63,11 +64,26 @@ def wait_for(condition: Callable[[], bool], what: str, timeout: float = WAIT_S) 
         time.sleep(0.02)
 
 
+def run_demo(argv: list[str], timeout: float) -> subprocess.CompletedProcess[bytes]:
+    """`sonqld demo` in its own process group, so that a time-out kills its plant, learner
+    and daemon too, not only the demo that started them."""
+    with subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+    ) as proc:
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+            raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
 def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--lock-step", "5"]
     argv += ["--sim-minutes", "0.5", "--seed", "0", "--no-dashboard", "--out", str(out)]
-    done = subprocess.run(argv, capture_output=True, timeout=180, check=False)
+    done = run_demo(argv, timeout=180)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     curve = summary["reward_curve"]["yaw"]["avg20"]
@@ -83,6 +99,25 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     starts = metrics["tick_start"]
     assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
     assert all(a < b for a, b in pairwise(starts))
+
+
+def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Path) -> None:
+    """uris-both: x learns no transition with the target unseen, yaw learns them all; a tick
+    waits only for the DOFs that sent a sample (else 5 s, `lock_step_timeout`, per skip)."""
+    out = tmp_path / "demo"
+    argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "both", "--lock-step", "3"]
+    argv += ["--sim-minutes", "0.5", "--seed", "0", "--no-dashboard", "--out", str(out)]
+    done = run_demo(argv, timeout=180)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    versions = summary["weights_version"]  # lock-step: one version per sample learnt
+    assert 0 < versions["x"] < versions["yaw"] - 20  # seed 0 loses the target ≈ 50 ticks
+    assert summary["wall_seconds"] < 60  # ≈ 4 s; 20 waits for x would take 100 s
+    cfg = AppConfig.model_validate_json((out / "config.json").read_text())
+    curves = {d: summary["reward_curve"][d.value]["avg20"] for d in Dof}
+    reference = episode.learn(cfg, UrisConfig(), seed=0, ticks=len(curves[Dof.X]) + 1, sweeps=3)
+    for d, curve in curves.items():
+        assert curve == reference.avg20[d][: len(curve)]
 
 
 def test_demo_keeps_the_configs_learner_mode_unless_told_to_lock_step(tmp_path: Path) -> None:
