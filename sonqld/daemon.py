@@ -43,7 +43,7 @@ from collections import deque
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -116,6 +116,15 @@ def percentiles(seconds: Collection[float]) -> dict[str, float | int]:
 
 RECENT_TICKS = 10_000
 """Ticks the figures cover unless `--metrics FILE` asks for all: a service's memory stays flat."""
+
+
+class _PendingTick(NamedTuple):
+    """A tick between `sense` and `act`: when its reading came, and its samples' stamp and
+    DOFs (lock-step waits for weights trained on those samples)."""
+
+    arrival: float
+    stamp: float
+    dofs: frozenset[Dof]
 
 
 @dataclass
@@ -198,9 +207,7 @@ class Daemon:
             d: session.declare_publisher(stream_key(s, StreamTopic.TELEMETRY))
             for d, s in self.streams.items()
         }
-        self._pending: tuple[float, float, frozenset[Dof]] | None = None
-        """Lock-step: (reading arrival, sample stamp, the DOFs with a sample) of a tick
-        waiting for its weights."""
+        self._pending: _PendingTick | None = None
         self._pending_timer: asyncio.TimerHandle | None = None
         self._watchdog: asyncio.TimerHandle | None = None
         self._published: dict[Dof, float] = {}
@@ -391,7 +398,8 @@ class Daemon:
         if not self.ctl.install_weights(dof, layers, version, stamp):
             return
         self._published.setdefault(dof, published)
-        if self._pending is not None and self.ctl.weights_cover(*self._pending[1:]):
+        pending = self._pending
+        if pending is not None and self.ctl.weights_cover(pending.stamp, pending.dofs):
             self._finish()
 
     def on_reading(self, reading: SensorReading, arrival: float, source: str = "") -> None:
@@ -409,7 +417,7 @@ class Daemon:
             self._stale_since = None
         samples = self.ctl.sense(reading)
         if self._clocked:  # command first: the samples are not on the latency path
-            self._pending = (arrival, reading.stamp, frozenset(samples))
+            self._pending = _PendingTick(arrival, reading.stamp, frozenset(samples))
             self._finish()
             for dof, s in samples.items():
                 self._samples[dof].put(encode(s))
@@ -417,8 +425,8 @@ class Daemon:
         for dof, s in samples.items():
             self._samples[dof].put(encode(s))
         self.metrics.tick(start, start - arrival)
-        self._pending = (arrival, reading.stamp, frozenset(samples))
-        if self.cfg.daemon.lock_step and not self.ctl.weights_cover(*self._pending[1:]):
+        pending = self._pending = _PendingTick(arrival, reading.stamp, frozenset(samples))
+        if self.cfg.daemon.lock_step and not self.ctl.weights_cover(pending.stamp, pending.dofs):
             self._disarm_watchdog()
             self._pending_timer = self.loop.call_later(
                 self.cfg.daemon.lock_step_timeout, self._finish
@@ -429,7 +437,7 @@ class Daemon:
     def _finish(self) -> None:
         """Second half of a tick: act, command, then telemetry (off the critical path)."""
         assert self._pending is not None
-        arrival = self._pending[0]
+        arrival = self._pending.arrival
         self._pending = None
         if self._pending_timer is not None:
             self._pending_timer.cancel()
