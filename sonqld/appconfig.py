@@ -118,14 +118,20 @@ class WallConfig(_Strict):
 
 
 class LostConfig(_Strict):
-    """The fixed "do not surge blind" behaviour, above the learnt one in priority.
+    """The fixed behaviour while the target is not seen, above the learnt ones in priority.
 
     A lost target gives no distance: its X state reads as the edge it was last seen on, which
     for a target that left the image sideways is either edge by chance. The PD reference stops
-    surging then; with this on, so does the learnt X (the yaw still turns to find it).
+    surging then; with this on, so does the learnt X. With `search` the learnt yaw, too, does
+    what the PD reference does: it turns towards the side the target was last seen on.
     """
 
     enabled: bool = True
+    search: bool = Field(
+        False,
+        description="while the target is lost, turn at the full yaw rate towards the side it "
+        "was last seen on (the PD reference's search); off, the yaw controller keeps driving",
+    )
 
 
 class RealtimeConfig(_Strict):

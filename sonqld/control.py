@@ -221,11 +221,11 @@ class Controller:
         assert self.reading is not None and self.detection is not None, "act before sense"
         proposed = {dof: self._propose(dof) for dof in Dof}
         executed = dict(proposed)
-        guarded = self._wall_guard(executed) or self._lost_guard(executed)
+        overrides = self._wall_guard(executed) | self._lost_guard(executed)
         for dof, slot in self.learnt.items():
             slot.proposed, slot.executed = proposed[dof], executed[dof]
         tick, stamp = self.tick, self.reading.stamp
-        modes = {dof: self._mode(dof, slot, guarded) for dof, slot in self.learnt.items()}
+        modes = {dof: self._mode(dof, slot, overrides) for dof, slot in self.learnt.items()}
         return Decision(
             self._command(executed, stamp),
             lambda: {
@@ -269,29 +269,39 @@ class Controller:
         slot.held = slot.hold - 1 if random else 0
         return float(slot.actions[choice])
 
-    def _wall_guard(self, setpoints: dict[Dof, float]) -> str:
-        """Near the tank wall and facing it, no forward surge; the reason it overrode, or ""."""
+    def _wall_guard(self, setpoints: dict[Dof, float]) -> dict[Dof, str]:
+        """Near the tank wall and facing it, no forward surge; why, per DOF it overrode."""
         wall, pose = self.cfg.wall, self.reading.pose if self.reading else None
         if not wall.enabled or pose is None or setpoints[Dof.X] <= 0.0:
-            return ""
+            return {}
         r = math.hypot(pose.x, pose.y)
         facing_out = math.cos(pose.yaw - math.atan2(pose.y, pose.x)) > 0.0
         if r < wall.tank_radius - wall.margin or not facing_out:
-            return ""
+            return {}
         setpoints[Dof.X] = 0.0
-        return "wall guard: stopped surging towards the tank wall"
+        return {Dof.X: "wall guard: stopped surging towards the tank wall"}
 
-    def _lost_guard(self, setpoints: dict[Dof, float]) -> str:
-        """Target lost, no surge; the reason it overrode, or "" if it did not."""
+    def _lost_guard(self, setpoints: dict[Dof, float]) -> dict[Dof, str]:
+        """Target lost: no surge and, with `search`, a full-rate turn towards the side it
+        was last seen on; why, per DOF it overrode."""
         assert self.detection is not None
-        if not self.cfg.lost.enabled or self.detection.visible or setpoints[Dof.X] == 0.0:
-            return ""
-        setpoints[Dof.X] = 0.0
-        return "target lost: stopped surging until it is seen again"
+        lost, det = self.cfg.lost, self.detection
+        if not lost.enabled or det.visible:
+            return {}
+        why: dict[Dof, str] = {}
+        if setpoints[Dof.X] != 0.0:
+            setpoints[Dof.X] = 0.0
+            why[Dof.X] = "target lost: stopped surging until it is seen again"
+        if lost.search:
+            turn = math.copysign(self.cfg.dof(Dof.YAW).limit(Dof.YAW), det.position[Dof.YAW.axis])
+            if setpoints[Dof.YAW] != turn:
+                setpoints[Dof.YAW] = turn
+                why[Dof.YAW] = "target lost: turning towards the side it was last seen on"
+        return why
 
-    def _mode(self, dof: Dof, slot: _Learnt, guarded: str) -> tuple[str, str]:
-        if guarded and dof is Dof.X:
-            return "override", guarded
+    def _mode(self, dof: Dof, slot: _Learnt, overrides: dict[Dof, str]) -> tuple[str, str]:
+        if dof in overrides:
+            return "override", overrides[dof]
         if slot.layers is None:
             return "no_weights", "no weights from a learner yet: random actions"
         mode = "learning" if slot.epsilon > 0 else "greedy"

@@ -181,6 +181,31 @@ def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: b
     assert ctl.act(0.0).command.setpoints["x"] == pytest.approx(0.3)
 
 
+@pytest.mark.parametrize("search", [True, False])
+def test_with_search_a_lost_target_turns_the_learnt_yaw_to_its_last_side(search: bool) -> None:
+    cfg = AppConfig(
+        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()},
+        daemon={"seed": 1},
+        lost={"search": search},
+    )
+    ctl = Controller(cfg)
+    assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, 1.0))  # greedy: full left
+    ctl.learnt[Dof.YAW].epsilon = 0.0
+    near_wall_facing_out = Pose2D(x=2.0, y=0.0, yaw=0.1)
+    ctl.sense(reading(0, yaw=-1.0, visible=False, pose=near_wall_facing_out))  # lost right
+    d = ctl.act(0.0)
+    t = d.telemetry[Dof.YAW]
+    assert t.proposed_action == pytest.approx(0.5)
+    if search:
+        assert t.mode == "override" and "last seen" in t.reason
+        assert d.command.setpoints["yaw"] == -0.5 == t.executed_action
+    else:
+        assert t.mode == "greedy" and d.command.setpoints["yaw"] == pytest.approx(0.5)
+    assert d.command.setpoints["x"] == 0.0  # the surge stops either way
+    ctl.sense(reading(1, yaw=0.3))  # seen again: the learnt turn is back
+    assert ctl.act(0.0).command.setpoints["yaw"] == pytest.approx(0.5)
+
+
 @pytest.mark.parametrize("hold", [1, 3])
 def test_random_actions_are_held_for_explore_hold_ticks_and_stay_a_share_epsilon(
     hold: int,
