@@ -94,7 +94,11 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     greedy = summary["evaluation"]["yaw"]["greedy"]
     assert greedy > evaluate(UrisConfig(), 0, 400, hold_still)[Dof.YAW] + 0.3
     rt = summary["realtime"]
-    assert rt["tick_lateness"]["n"] >= 99 and rt["weights_publish_to_use"]["n"] >= 99
+    # Every tick is timed; every learnt sample's weights are timed into use (the config does
+    # not learn the transitions with the target unseen, so there are fewer of them).
+    learnt = summary["weights_version"]["yaw"]
+    assert rt["tick_lateness"]["n"] >= 99 and learnt >= 50
+    assert learnt - 1 <= rt["weights_publish_to_use"]["n"] <= learnt
     metrics = json.loads((out / "metrics.json").read_text())  # bench/realtime.py reads these
     starts = metrics["tick_start"]
     assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
@@ -102,11 +106,16 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
 
 
 def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Path) -> None:
-    """uris-both: x learns no transition with the target unseen, yaw learns them all; a tick
+    """Both DOFs, x learning no transition with the target unseen and yaw all of them: a tick
     waits only for the DOFs that sent a sample (else 5 s, `lock_step_timeout`, per skip)."""
+    conf = tmp_path / "both.json"
+    data = load(CONFIG_DIR / "uris-both.toml").model_dump()
+    data["dofs"][Dof.YAW]["learn_lost"], data["lost"]["search"] = True, False
+    conf.write_text(AppConfig.model_validate(data).model_dump_json())
     out = tmp_path / "demo"
-    argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "both", "--lock-step", "3"]
-    argv += ["--sim-minutes", "0.5", "--seed", "0", "--no-dashboard", "--out", str(out)]
+    argv = [sys.executable, "-m", "sonqld.cli", "demo", "--config", str(conf), "--dof", "both"]
+    argv += ["--lock-step", "3", "--sim-minutes", "0.5", "--seed", "0", "--no-dashboard"]
+    argv += ["--out", str(out)]
     done = run_demo(argv, timeout=180)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -210,6 +219,9 @@ def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blin
     acted = 0
     while acted < 10:  # it keeps acting on the last good weights, and says so
         t = telemetry.get(timeout=WAIT_S)
+        if t.mode == "override":  # the target lost: the guard's search, not the learnt turn
+            assert "target lost" in t.reason and not t.learner_alive
+            continue
         if t.mode == "stale_sensor":
             # The plant's own delay, not the learner's exit: on loaded shared cores at 20x its
             # frames come more than two sample times (30 ms) apart now and then, and the spec
