@@ -64,6 +64,16 @@ def install(ctl: Controller, dof: Dof, w: Weights) -> bool:
     return ctl.install_weights(dof, check_weights(w, ctl.learnt[dof].config), w.version, w.stamp)
 
 
+def greedy_to_the_top(dof: Dof, **tables: object) -> Controller:
+    """Both DOFs learnt (`tables` over the config), `dof` greedy on weights that pick its
+    largest action."""
+    cfg = AppConfig(dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()}, daemon={"seed": 1}, **tables)
+    ctl = Controller(cfg)
+    assert install(ctl, dof, weights_favouring(cfg, dof, 1.0))
+    ctl.learnt[dof].epsilon = 0.0
+    return ctl
+
+
 def test_first_reading_gives_no_sample_then_transitions_carry_the_executed_action() -> None:
     ctl = Controller(config())
     assert ctl.sense(reading(0, yaw=0.1)) == {}
@@ -141,10 +151,7 @@ def test_weights_validation_shape_and_version() -> None:
 
 
 def test_wall_guard_overrides_forward_surge_and_the_sample_keeps_what_ran() -> None:
-    cfg = config()
-    ctl = Controller(cfg)
-    assert install(ctl, Dof.X, weights_favouring(cfg, Dof.X, 1.0))
-    ctl.learnt[Dof.X].epsilon = 0.0
+    ctl = greedy_to_the_top(Dof.X)
     near_wall_facing_out = Pose2D(x=2.0, y=0.0, yaw=0.1)
     ctl.sense(reading(0, pose=near_wall_facing_out))
     d = ctl.act(0.0)
@@ -160,14 +167,7 @@ def test_wall_guard_overrides_forward_surge_and_the_sample_keeps_what_ran() -> N
 
 @pytest.mark.parametrize("enabled", [True, False])
 def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: bool) -> None:
-    cfg = AppConfig(
-        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()},
-        daemon={"seed": 1},
-        lost={"enabled": enabled},
-    )
-    ctl = Controller(cfg)
-    assert install(ctl, Dof.X, weights_favouring(cfg, Dof.X, 1.0))
-    ctl.learnt[Dof.X].epsilon = 0.0
+    ctl = greedy_to_the_top(Dof.X, lost={"enabled": enabled})
     ctl.sense(reading(0, x=-1.0, visible=False))
     d = ctl.act(0.0)
     t = d.telemetry[Dof.X]
@@ -183,14 +183,7 @@ def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: b
 
 @pytest.mark.parametrize("search", [True, False])
 def test_with_search_a_lost_target_turns_the_learnt_yaw_to_its_last_side(search: bool) -> None:
-    cfg = AppConfig(
-        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()},
-        daemon={"seed": 1},
-        lost={"search": search},
-    )
-    ctl = Controller(cfg)
-    assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, 1.0))  # greedy: full left
-    ctl.learnt[Dof.YAW].epsilon = 0.0
+    ctl = greedy_to_the_top(Dof.YAW, lost={"search": search})  # greedy: full left
     near_wall_facing_out = Pose2D(x=2.0, y=0.0, yaw=0.1)
     ctl.sense(reading(0, yaw=-1.0, visible=False, pose=near_wall_facing_out))  # lost right
     d = ctl.act(0.0)
