@@ -76,6 +76,9 @@ class DofConfig(_Strict):
     action_gap: float = Field(
         0.0, ge=0, lt=1, description="β: advantage learning's target (SONQLConfig.action_gap)"
     )
+    n_step: int = Field(
+        1, ge=1, le=10, description="learn n-step returns (SONQLConfig.n_step); 1: the paper"
+    )
     pd_kp: float | None = Field(
         None, description="PD gain per unit image position; default plant_sim's tuned one"
     )
@@ -106,6 +109,7 @@ class DofConfig(_Strict):
             mirror=self.mirror,
             clip_targets=self.clip_targets,
             action_gap=self.action_gap,
+            n_step=self.n_step,
         )
 
 

@@ -7,7 +7,9 @@ reproduce bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -15,14 +17,14 @@ import torch
 
 from schemas import LearnerStats, LearningSample, Weights
 from sonqld.core.config import SONQLConfig
+from sonqld.core.database import SampleDatabase
 from sonqld.core.network import select
+from sonqld.core.returns import NStepFolder, Transition
 from sonqld.core.sonql import SONQL
 
 SOURCE_HANDOVER_S = 2.0
 """Wall seconds a stream's publisher must have been silent before another one may take over
 (a restarted daemon is a new Zenoh source whose `seq` starts again at 0)."""
-
-_DB_ARRAYS = ("state", "action", "reward", "next_state", "terminal", "seq", "key", "valid")
 
 
 def stream_seed(base: int, key: str) -> int:
@@ -35,6 +37,7 @@ class StreamLearner:
 
     def __init__(self, config: SONQLConfig, seed: int, device: str = "cpu") -> None:
         self.sonql = SONQL(config, n_nets=1, seed=seed, device=torch.device(device))
+        self.folder = NStepFolder(config.n_step, config.gamma)
         self.received = 0
         self.missed = 0
         self.next_seq: int | None = None
@@ -56,30 +59,47 @@ class StreamLearner:
         Sequence numbers count per source: a repeat or an older one is `replayed` (history
         re-delivers what a checkpoint already holds), a gap adds to `missed`. Another source
         takes over only once the current one has been silent for SOURCE_HANDOVER_S
-        (`foreign_source` before that); its numbers then start a new count.
+        (`foreign_source` before that); its numbers then start a new count. With n-step
+        returns the sample is folded with the ones before it (`returns`); a gap or a new
+        source ends the fold.
         """
         if len(sample.state) != self.sonql.config.state_dim:
             return "state_size"
+        folded: list[Transition] = []
         if source != self.source:
             if self.heard is not None and now - self.heard < SOURCE_HANDOVER_S:
                 return "foreign_source"
             self.source, self.next_seq = source, None
+            folded += self.folder.flush()
         if self.next_seq is not None and sample.seq < self.next_seq:
             return "replayed"
         self.heard = now
-        if self.next_seq is not None:
+        if self.next_seq is not None and sample.seq > self.next_seq:
             self.missed += sample.seq - self.next_seq
+            folded += self.folder.flush()
         self.next_seq = sample.seq + 1
         self.received += 1
         self.stamp = max(self.stamp, sample.stamp)
-        self.sonql.observe(
-            np.asarray([sample.state]),
-            np.asarray([sample.action]),
-            np.asarray([sample.reward]),
-            np.asarray([sample.next_state]),
-            np.asarray([sample.terminal]),
-            seq=np.asarray([sample.seq]),
+        folded += self.folder.push(
+            Transition(
+                tuple(sample.state),
+                sample.action,
+                sample.reward,
+                tuple(sample.next_state),
+                sample.terminal,
+                sample.seq,
+            )
         )
+        for t in folded:
+            self.sonql.observe(
+                np.asarray([t.state]),
+                np.asarray([t.action]),
+                np.asarray([t.reward]),
+                np.asarray([t.next_state]),
+                np.asarray([t.terminal]),
+                seq=np.asarray([t.seq]),
+                steps=np.asarray([t.steps]),
+            )
         return None
 
     @property
@@ -117,7 +137,7 @@ class StreamLearner:
     def snapshot(self, prefix: str) -> dict[str, Any]:
         """Everything a restart needs, bit for bit, as checkpoint entries named `prefix`*."""
         q, db = self.sonql, self.sonql.db
-        out: dict[str, Any] = {f"{prefix}db/{n}": getattr(db, n) for n in _DB_ARRAYS}
+        out: dict[str, Any] = {f"{prefix}db/{n}": getattr(db, n) for n in db.ARRAYS}
         out |= {f"{prefix}w/{i}": w.detach().cpu().numpy() for i, w in enumerate(q.weights)}
         out |= {f"{prefix}avg/{i}": a.detach().cpu().numpy() for i, a in enumerate(q.average)}
         out[f"{prefix}updates"] = q.updates
@@ -133,6 +153,7 @@ class StreamLearner:
             "version": self.version,
             "td_loss": self.td_loss,
             "epsilon": q.config.epsilon,
+            "pending": [dataclasses.asdict(t) for t in self.folder.pending],
         }
         return out
 
@@ -144,7 +165,10 @@ class StreamLearner:
         """
         q, db = self.sonql, self.sonql.db
         meta = payload[f"{prefix}meta"]
-        for name in _DB_ARRAYS:
+        for name in SampleDatabase.ARRAYS:
+            if name == "steps" and f"{prefix}db/steps" not in payload:  # before n-step returns
+                db.steps = np.ones_like(payload[f"{prefix}db/seq"])
+                continue
             setattr(db, name, payload[f"{prefix}db/{name}"])
         db.used = int(meta["used"])
         q.weights = [
@@ -165,3 +189,8 @@ class StreamLearner:
             int(meta["version"]),
             meta["td_loss"],
         )
+        pending = [
+            Transition(**t | {"state": tuple(t["state"]), "next_state": tuple(t["next_state"])})
+            for t in meta.get("pending", [])
+        ]  # the newest n - 1: a checkpoint taken with a longer n_step may hold more
+        self.folder.pending = deque(pending[len(pending) - self.folder.n + 1 :])

@@ -366,7 +366,7 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
     agent = filled(config(), compiled=True)
     a = agent._database_arrays(agent.db.used)
     c = agent.config
-    args = [a["inputs"], a["next_inputs"], a["reward"], a["live"], a["valid"]]
+    args = [a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"]]
     for i, bad in ((2, a["reward"].astype(np.float64)), (0, a["inputs"][:, :, :-1].copy())):
         wrong = [*args[:i], bad, *args[i + 1 :]]
         with pytest.raises(ValueError, match="the compiled step needs a C-contiguous"):
@@ -374,7 +374,6 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
                 agent.weights,
                 *wrong,
                 agent.scaled_actions_np,
-                c.gamma,
                 c.target_range,
                 1e-3,
                 c.error_bound,

@@ -93,8 +93,8 @@ static void gather(const float *rows_base, int width, const int *rows, int count
 
 int sonql_batch_step(int n_nets, int n_samples, int n_layers, const int *sizes,
                      float *const *weights, const float *inputs, const float *next_inputs,
-                     const float *reward, const uint8_t *live, const uint8_t *valid,
-                     const float *scaled_actions, int n_actions, float gamma, float target_low,
+                     const float *reward, const float *discount, const uint8_t *valid,
+                     const float *scaled_actions, int n_actions, float target_low,
                      float target_high, float learning_rate, float error_bound,
                      float *td_out) {
     if (n_layers < 1 || n_layers > MAX_LAYERS) return 1;
@@ -135,7 +135,7 @@ int sonql_batch_step(int n_nets, int n_samples, int n_layers, const int *sizes,
             float *target_block = (float *)target;
             for (int k = 0; k < count; k++) {
                 int64_t s = base + rows[k];
-                float y = ((float *)best)[k] * gamma * (float)live[s] + reward[s];
+                float y = ((float *)best)[k] * discount[s] + reward[s];
                 target_block[k] = y < target_low ? target_low : y > target_high ? target_high : y;
             }
             for (int k = count; k < BLOCK; k++) target_block[k] = 0.0f;

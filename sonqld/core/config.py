@@ -84,6 +84,17 @@ class SONQLConfig(BaseModel):
         "lose value and the gap between them grows; an approximation error then changes the "
         "greedy action less often. 0: the paper's Q-learning target. Sequential update only",
     )
+    n_step: int = Field(
+        default=1,
+        ge=1,
+        le=10,
+        description="n: learn from n-step transitions (s_t, a_t, Σᵢ γⁱ r_t+i, s_t+n), folded from "
+        "consecutive executed ones, with the target's discount γⁿ (uncorrected n-step "
+        "Q-learning, as in Rainbow: Hessel et al. 2018). A reward reaches the states n ticks "
+        "before it in one back-up, and each target leans on the network's estimate γⁿ⁻¹ less. "
+        "A break (a missed or skipped transition, a terminal one) ends the fold early. 1: the "
+        "paper's one-step target. Folded per stream (`sonqld.learning.StreamLearner`)",
+    )
     td_clip: float | None = Field(
         default=None,
         gt=0.0,
@@ -153,6 +164,11 @@ class SONQLConfig(BaseModel):
 
     def scale_reward(self, reward: NDArray[np.floating] | float) -> NDArray[np.float64]:
         return _to_unit(np.asarray(reward, dtype=np.float64), self.reward_low, self.reward_high)
+
+    def return_weight(self, steps: NDArray[np.integer]) -> NDArray[np.float64]:
+        """Σᵢ₌₀ᵏ⁻¹ γⁱ for k = `steps`: a k-step return of rewards r lies within r times it."""
+        k = np.asarray(steps, dtype=np.float64)
+        return np.asarray((1.0 - self.gamma**k) / (1.0 - self.gamma), dtype=np.float64)
 
 
 def _to_unit(

@@ -23,6 +23,9 @@ F32 = NDArray[np.float32]
 class SampleDatabase:
     """`n_dbs` independent databases of scaled samples with density parameter τ."""
 
+    ARRAYS = ("state", "action", "reward", "next_state", "terminal", "steps", "seq", "key", "valid")
+    """The per-sample arrays, each (n_dbs, capacity, ...): all a copy of the database needs."""
+
     def __init__(self, n_dbs: int, state_dim: int, density: float, capacity: int = 256) -> None:
         if density <= 0.0:
             raise ValueError(f"density τ must be positive, got {density}")
@@ -34,6 +37,8 @@ class SampleDatabase:
         self.reward = np.zeros((n_dbs, capacity), np.float32)
         self.next_state = np.zeros((n_dbs, capacity, state_dim), np.float32)
         self.terminal = np.zeros((n_dbs, capacity), bool)
+        self.steps = np.ones((n_dbs, capacity), np.int64)
+        """Executed transitions each sample folds (`SONQLConfig.n_step`): discount γ^steps."""
         self.seq = np.zeros((n_dbs, capacity), np.int64)
         self.key = np.zeros((n_dbs, capacity, state_dim + 2), np.float32)
         self.valid = np.zeros((n_dbs, capacity), bool)
@@ -58,6 +63,7 @@ class SampleDatabase:
         next_state: F32,
         terminal: NDArray[np.bool_],
         seq: NDArray[np.int64] | None = None,
+        steps: NDArray[np.int64] | None = None,
     ) -> NDArray[np.int64]:
         """Add one scaled sample to each database; return how many old samples each evicted.
 
@@ -79,6 +85,7 @@ class SampleDatabase:
         self.next_state[rows, slot] = next_state
         self.terminal[rows, slot] = terminal
         self.seq[rows, slot] = 0 if seq is None else seq
+        self.steps[rows, slot] = 1 if steps is None else steps
         self.key[rows, slot] = key
         self.valid[rows, slot] = True
         self.used = max(self.used, int(slot.max()) + 1)
@@ -94,7 +101,7 @@ class SampleDatabase:
 
     def _grow(self) -> None:
         """Double the capacity; only reached while τ still lets the database grow."""
-        for name in ("state", "action", "reward", "next_state", "terminal", "seq", "key", "valid"):
+        for name in self.ARRAYS:
             old = getattr(self, name)
             new = np.zeros((old.shape[0], 2 * old.shape[1], *old.shape[2:]), old.dtype)
             new[:, : old.shape[1]] = old

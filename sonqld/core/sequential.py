@@ -1,7 +1,8 @@
 """The paper's sequential update: one back-propagation step per stored sample, compiled.
 
 A sweep visits each learner's samples in its own random order and takes one gradient step of
-α on ½ (Q(s, a) − y)² per sample, the target y = r + γ · maxₐ' Q(s', a') (less the action
+α on ½ (Q(s, a) − y)² per sample, the target y = r + γᵏ · maxₐ' Q(s', a') (k the steps the
+sample folds; less the action
 gap's term, if any) computed with the weights as they are at that moment. Each step touches a
 few hundred numbers, so in torch the per-call overhead (≈25 calls a step) would dominate by
 two orders of magnitude; this is the same arithmetic as `SONQL._step` on one sample, written as
@@ -75,12 +76,11 @@ def _sweep_one(  # type: ignore[no-untyped-def]
     inputs,
     next_inputs,
     reward,
-    live,
+    discount,
     order,
     sizes,
     scaled_actions,
     alpha,
-    gamma,
     gap,
     clip,
     td,
@@ -97,7 +97,7 @@ def _sweep_one(  # type: ignore[no-untyped-def]
     for j in range(sizes[t]):
         n = order[t, j]
         best = _best(weights, t, next_inputs[t, n], n_state, scaled_actions, activations, base)
-        target = reward[t, n] + gamma * best * live[t, n]
+        target = reward[t, n] + best * discount[t, n]
         x[:] = inputs[t, n]
         best_here = np.float32(0.0)
         if gap > 0.0:
@@ -127,25 +127,25 @@ def _sweep_one(  # type: ignore[no-untyped-def]
 
 @njit(cache=True)
 def _serial(  # type: ignore[no-untyped-def]
-    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap, clip,
+    weights, inputs, next_inputs, reward, discount, order, sizes, acts, alpha, gap, clip,
     td, a, d, xs, b,
 ):  # fmt: skip
     for t in range(inputs.shape[0]):
         _sweep_one(
-            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap,
-            clip, td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, discount, order, sizes, acts, alpha, gap, clip,
+            td, a, d, xs, b,
         )  # fmt: skip
 
 
 @njit(parallel=True, cache=True)
 def _parallel(  # type: ignore[no-untyped-def]
-    weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap, clip,
+    weights, inputs, next_inputs, reward, discount, order, sizes, acts, alpha, gap, clip,
     td, a, d, xs, b,
 ):  # fmt: skip
     for t in prange(inputs.shape[0]):
         _sweep_one(
-            t, weights, inputs, next_inputs, reward, live, order, sizes, acts, alpha, gamma, gap,
-            clip, td, a, d, xs, b,
+            t, weights, inputs, next_inputs, reward, discount, order, sizes, acts, alpha, gap, clip,
+            td, a, d, xs, b,
         )  # fmt: skip
 
 
@@ -154,12 +154,11 @@ def sequential_sweep(
     inputs: F32,
     next_inputs: F32,
     reward: F32,
-    live: NDArray[np.bool_],
+    discount: F32,
     order: NDArray[np.int64],
     sizes: NDArray[np.int64],
     scaled_actions: F32,
     alpha: float,
-    gamma: float,
     td: F32,
     parallel: bool,
     target_range: tuple[float, float],
@@ -169,7 +168,8 @@ def sequential_sweep(
     """One sequential sweep for every learner t, visiting samples order[t, :sizes[t]].
 
     weights: the augmented layers (T, in + 1, out), updated in place. inputs (T, N, S + 2) =
-    [s, a, 1]; next_inputs (T, N, S + 1) = [s', 1]. Writes each sample's TD error (Q − y,
+    [s, a, 1]; next_inputs (T, N, S + 1) = [s', 1]; discount (T, N) = γ^steps, 0 where
+    terminal. Writes each sample's TD error (Q − y,
     before its step) into td (T, N). `parallel` runs the learners on numba's thread pool.
     With `action_gap` β each target is lowered by β (maxₐ Q(s, a) − Q(s, a)) first
     (`SONQLConfig.action_gap`). Each target y is clipped to `target_range` (see
@@ -188,8 +188,8 @@ def sequential_sweep(
     flushes = torch.set_flush_denormal(True)
     try:
         kernel(
-            weights, inputs, next_inputs, reward, live, order, sizes, scaled_actions,
-            np.float32(alpha), np.float32(gamma), np.float32(action_gap),
+            weights, inputs, next_inputs, reward, discount, order, sizes, scaled_actions,
+            np.float32(alpha), np.float32(action_gap),
             # clip: (lowest target, highest target, largest |error| in the gradient)
             (np.float32(target_range[0]), np.float32(target_range[1]), np.float32(error_bound)),
             td, activations, deltas, xs, bases,

@@ -7,7 +7,8 @@ transition (phases 1-2 of the paper: assemble the sample, update the database) a
 Proposing the next action (phase 4) uses `greedy_layers()` with the numpy forward pass.
 
 Update modes, both on the summed squared TD error ½ Σᵢ (Q(sᵢ, aᵢ) − yᵢ)², with
-yᵢ = rᵢ + γ · maxₐ' Q(s'ᵢ, a') (just rᵢ for a terminal transition):
+yᵢ = rᵢ + γᵏ · maxₐ' Q(s'ᵢ, a') (just rᵢ for a terminal transition; k = 1 but for a sample
+folding k transitions, `returns`):
 - `sequential` (the paper): the samples in random order, one gradient step of α per sample,
   each target taken with the weights as they are at that moment.
 - `batch`: one step of α on the whole sum, all targets from the same weights. To first order
@@ -87,23 +88,28 @@ class SONQL:
         next_state: NDArray[np.floating],
         terminal: NDArray[np.bool_],
         seq: NDArray[np.int64] | None = None,
+        steps: NDArray[np.int64] | None = None,
     ) -> NDArray[np.int64]:
-        """Store one executed transition per learner (raw units); returns samples evicted.
+        """Store one transition per learner (raw units); returns samples evicted.
 
-        With `mirror`, its mirror image goes in first, so that where the two lie closer than τ
-        (near the centre) the executed transition is the one kept.
+        `steps` (default 1) says how many executed transitions each folds (`returns`): its
+        reward is then their discounted sum, and its distance key uses the sum's mean per
+        discounted step, so that τ means the same for every fold. With `mirror`, its mirror
+        image goes in first, so that where the two lie closer than τ (near the centre) the
+        transition as given is the one kept.
         """
         c = self.config
         s = c.scale_state(state).astype(np.float32)
         a = c.scale_action(action).astype(np.float32)
         s_next = c.scale_state(next_state).astype(np.float32)
         stored_reward = np.asarray(np.asarray(reward) * c.value_scale, np.float32)
-        key_reward = c.scale_reward(reward).astype(np.float32)
+        k = np.ones(self.n_nets, np.int64) if steps is None else np.asarray(steps, np.int64)
+        key_reward = c.scale_reward(np.asarray(reward) / c.return_weight(k)).astype(np.float32)
         done = np.asarray(terminal, bool)
         evicted = np.zeros(self.n_nets, np.int64)
         if c.mirror:
-            evicted += self.db.insert(-s, -a, stored_reward, key_reward, -s_next, done, seq)
-        return evicted + self.db.insert(s, a, stored_reward, key_reward, s_next, done, seq)
+            evicted += self.db.insert(-s, -a, stored_reward, key_reward, -s_next, done, seq, k)
+        return evicted + self.db.insert(s, a, stored_reward, key_reward, s_next, done, seq, k)
 
     def learn(self) -> NDArray[np.float64]:
         """One learning iteration over every stored sample; returns the mean squared TD error."""
@@ -155,7 +161,9 @@ class SONQL:
             "inputs": np.concatenate([db.state[:, :n], db.action[:, :n, None], ones], axis=2),
             "next_inputs": np.concatenate([db.next_state[:, :n], ones], axis=2),
             "reward": np.ascontiguousarray(db.reward[:, :n]),
-            "live": np.ascontiguousarray(~db.terminal[:, :n]),
+            "discount": np.where(
+                db.terminal[:, :n], 0.0, self.config.gamma ** db.steps[:, :n]
+            ).astype(np.float32),
             "valid": np.ascontiguousarray(db.valid[:, :n]),
         }
         self._arrays_key = key
@@ -178,10 +186,9 @@ class SONQL:
                 a["inputs"],
                 a["next_inputs"],
                 a["reward"],
-                a["live"],
+                a["discount"],
                 a["valid"],
                 self.scaled_actions_np,
-                c.gamma,
                 c.target_range,
                 c.learning_rate,
                 c.error_bound,
@@ -189,7 +196,11 @@ class SONQL:
             return td, a["valid"]
         batch = self._database_tensors(n)
         td_t = self._step(
-            batch["inputs"], batch["next_inputs"], batch["reward"], batch["live"], batch["valid"]
+            batch["inputs"],
+            batch["next_inputs"],
+            batch["reward"],
+            batch["discount"],
+            batch["valid"],
         )
         return td_t.cpu().numpy(), batch["valid"].cpu().numpy()
 
@@ -210,12 +221,11 @@ class SONQL:
             a["inputs"],
             a["next_inputs"],
             a["reward"],
-            a["live"],
+            a["discount"],
             np.argsort(keys, axis=1),
             valid.sum(axis=1).astype(np.int64),
             self.scaled_actions_np,
             self.config.learning_rate,
-            self.config.gamma,
             td,
             parallel=self.n_nets > 1,
             target_range=self.config.target_range,
@@ -229,7 +239,7 @@ class SONQL:
         inputs: torch.Tensor,
         next_inputs: torch.Tensor,
         reward: torch.Tensor,
-        live: torch.Tensor,
+        discount: torch.Tensor,
         mask: torch.Tensor,
     ) -> torch.Tensor:
         """One gradient step of α on ½ Σ (Q − y)² over the samples where `mask` is set
@@ -242,7 +252,7 @@ class SONQL:
         c = self.config
         with torch.no_grad():
             best_next = q_all_actions(self.weights, next_inputs, self.scaled_actions).amax(dim=2)
-            target = (reward + c.gamma * best_next * live).clamp_(*c.target_range)
+            target = (reward + best_next * discount).clamp_(*c.target_range)
             activations = forward_augmented(self.weights, inputs)
             td = activations.pop()[..., 0] - target
             error = td if c.td_clip is None else td.clamp(-c.td_clip, c.td_clip)
