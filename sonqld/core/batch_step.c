@@ -135,7 +135,10 @@ int sonql_batch_step(int n_nets, int n_samples, int n_layers, const int *sizes,
             float *target_block = (float *)target;
             for (int k = 0; k < count; k++) {
                 int64_t s = base + rows[k];
-                float y = ((float *)best)[k] * discount[s] + reward[s];
+                /* the product rounded before the add (volatile: no FMA), as the one-step
+                   target γ·best·live + r always was: earlier runs stay bit for bit */
+                volatile float discounted = ((float *)best)[k] * discount[s];
+                float y = discounted + reward[s];
                 target_block[k] = y < target_low ? target_low : y > target_high ? target_high : y;
             }
             for (int k = count; k < BLOCK; k++) target_block[k] = 0.0f;

@@ -2,11 +2,11 @@
 
 A sweep visits each learner's samples in its own random order and takes one gradient step of
 α on ½ (Q(s, a) − y)² per sample, the target y = r + γᵏ · maxₐ' Q(s', a') (k the steps the
-sample folds; less the action
-gap's term, if any) computed with the weights as they are at that moment. Each step touches a
-few hundred numbers, so in torch the per-call overhead (≈25 calls a step) would dominate by
-two orders of magnitude; this is the same arithmetic as `SONQL._step` on one sample, written as
-scalar loops for numba, in place on the augmented weights (see `torch_network.augment`).
+sample folds; less the action gap's term, if any) computed with the weights as they are at
+that moment. Each step touches a few hundred numbers, so in torch the per-call overhead (≈25
+calls a step) would dominate by two orders of magnitude; this is the same arithmetic as
+`SONQL._step` on one sample, written as scalar loops for numba, in place on the augmented
+weights (see `torch_network.augment`).
 
 The weights and the work buffers are passed as tuples of arrays (homogeneous tuples compile to
 plain pointers; a numba typed List costs a helper call and reference counting per access, and
