@@ -112,11 +112,19 @@ class Progress:
 
 
 def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
+    """The config every process of the demo runs: the file's, with the demo's clock and seed.
+
+    In scaled time the learner's `publish_period` (wall seconds) shrinks by the time scale,
+    as the tick period does, so the weights lag the samples by the share of a tick they would
+    on the robot (at 5×, 0.1 s unscaled would be 1.7 ticks instead of a third of one).
+    """
     path = args.config or CONFIG_DIR / f"uris-{args.dof}.toml"
     lock_step = args.lock_step is not None
     learner: dict[str, object] = {"seed": args.seed}
     if lock_step:  # the daemon waits for every sample's weights; else the config's own mode
         learner |= {"sweeps_per_sample": args.lock_step, "publish_period": 0.0}
+    else:
+        learner["publish_period"] = load(path).learner.publish_period / args.time_scale
     overrides: dict[str, object] = {
         "daemon": {
             "seed": args.seed,

@@ -19,6 +19,7 @@ from contextlib import ExitStack
 from itertools import pairwise
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from plant_sim.uris.config import Dof, UrisConfig
@@ -140,7 +141,9 @@ def test_demo_keeps_the_configs_learner_mode_unless_told_to_lock_step(tmp_path: 
     assert stepped.learner.sweeps_per_sample == 4 and stepped.daemon.lock_step
     assert stepped.learner.publish_period == 0.0  # the lock-step daemon waits for every sample
     default = demo_config(build_parser().parse_args(["demo", "--out", str(tmp_path)]), "tcp/x:1")
-    assert default.learner.sweeps_per_sample == 3 and default.learner.publish_period == 0.1
+    assert default.learner.sweeps_per_sample == 3  # the config's, and its 0.1 s publish period
+    assert default.learner.publish_period == pytest.approx(0.1 / 5)  # in the default 5× time
+    assert scaled.learner.publish_period == pytest.approx(data.learner.publish_period / 5)
 
 
 def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blind(
