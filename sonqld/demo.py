@@ -123,8 +123,6 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     learner: dict[str, object] = {"seed": args.seed}
     if lock_step:  # the daemon waits for every sample's weights; else the config's own mode
         learner |= {"sweeps_per_sample": args.lock_step, "publish_period": 0.0}
-    else:
-        learner["publish_period"] = load(path).learner.publish_period / args.time_scale
     overrides: dict[str, object] = {
         "daemon": {
             "seed": args.seed,
@@ -134,7 +132,13 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
         "learner": learner,
         "zenoh": ZenohConfig(connect=(endpoint,)).model_dump(),
     }
-    return load(path, overrides)
+    cfg = load(path, overrides)
+    if lock_step:
+        return cfg
+    period = cfg.learner.publish_period / args.time_scale
+    return cfg.model_copy(
+        update={"learner": cfg.learner.model_copy(update={"publish_period": period})}
+    )
 
 
 def _spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
