@@ -51,8 +51,9 @@ def _run_uris(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import zenoh
 
     from plant_sim.uris.config import UrisConfig
-    from plant_sim.uris.node import serve, zenoh_config
+    from plant_sim.uris.node import serve
     from schemas import InvalidKeyError, validate_name
+    from sonqld.bus import zenoh_config
 
     try:
         validate_name(args.robot, "robot")

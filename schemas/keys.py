@@ -42,6 +42,14 @@ class StreamTopic(StrEnum):
     WEIGHTS = "weights"
     TELEMETRY = "telemetry"
     LEARNER_STATS = "learner/stats"
+    SPEC = "spec"
+
+
+class BehaviourTopic(StrEnum):
+    """Suffixes under ``sonql/{robot}/{behavior}/``: the external behaviour's plant."""
+
+    OBSERVATION = "observation"
+    ACTION = "action"
 
 
 class InvalidKeyError(ValueError):
@@ -102,6 +110,12 @@ def stream_pattern(
         f"sonql/{_chunk_or_any(robot, 'robot')}/{_chunk_or_any(behavior, 'behavior')}"
         f"/{_chunk_or_any(dof, 'dof')}/{StreamTopic(topic)}"
     )
+
+
+def behaviour_key(robot: str, behavior: str, topic: BehaviourTopic) -> str:
+    """``sonql/{robot}/{behavior}/{topic}``: what a tool's plant and the daemon exchange."""
+    robot, behavior = validate_name(robot, "robot"), validate_name(behavior, "behavior")
+    return f"sonql/{robot}/{behavior}/{BehaviourTopic(topic)}"
 
 
 def _admin_command(command: str) -> AdminCommand:

@@ -52,6 +52,15 @@ Count = Annotated[int, Field(ge=0, le=2**63 - 1)]
 Name = Annotated[str, StringConstraints(pattern=rf"^{NAME_PATTERN}$", max_length=MAX_NAME_LEN)]
 Text = Annotated[str, Field(max_length=MAX_TEXT_LEN)]
 Vector = Annotated[list[float], Field(max_length=MAX_VECTOR_LEN)]
+SpecValue = (
+    bool
+    | int
+    | float
+    | Annotated[str, Field(max_length=MAX_TEXT_LEN)]
+    | list[int]
+    | list[float]
+    | None
+)
 PerDof = Annotated[
     dict[Name, float],
     Field(max_length=MAX_MAP_ENTRIES, description="keyed by DOF name: x (surge), yaw"),
@@ -283,6 +292,67 @@ class LearnerStats(WireMessage):
     iterations: Count = Field(description="learning iterations (database sweeps) so far")
 
 
+class StreamSpec(WireMessage):
+    """Daemon → learners on ``.../spec`` (late joiners get the last): what the stream learns.
+
+    The one source of a stream's learning settings: a learner builds the stream's database
+    and network from it, so it needs no copy of the daemon's config.
+    """
+
+    SCHEMA = "sonql.stream_spec"
+
+    kind: Name = Field(description="the behaviour installed under this name drives the stream")
+    sample_time: float = Field(gt=0, description="s between samples on the plant's clock")
+    state_names: list[Text] = Field(min_length=1, max_length=MAX_VECTOR_LEN)
+    action_unit: Text = ""
+    sonql: dict[Name, SpecValue] = Field(
+        max_length=MAX_MAP_ENTRIES,
+        description="the core's SONQLConfig: the spaces (state_low, state_high, action_low, "
+        "action_high, n_actions, reward_low, reward_high) and the learning settings",
+    )
+
+
+# ---------------------------------------------------------- the external behaviour (sonql/...)
+
+
+class Observation(WireMessage):
+    """A tool → daemon on ``sonql/{robot}/{behavior}/observation``, once per sample time: what
+    the external behaviour's plant senses, per DOF."""
+
+    SCHEMA = "sonql.observation"
+
+    seq: Count = Field(description="increments by one per observation")
+    stamp: Stamp
+    states: dict[Name, Vector] = Field(
+        max_length=MAX_MAP_ENTRIES, description="per DOF, the state to act in now"
+    )
+    rewards: dict[Name, float] = Field(
+        max_length=MAX_MAP_ENTRIES,
+        description="per DOF, the reward of the transition that ended here",
+    )
+    terminal: bool = Field(False, description="that transition ended the task (a goal reached)")
+    end_states: dict[Name, Vector] | None = Field(
+        default=None,
+        max_length=MAX_MAP_ENTRIES,
+        description="an episode restarted: per DOF the state the last transition ended in "
+        "(`states` is the new start); none otherwise",
+    )
+    applied: PerDof = Field(
+        default_factory=dict, description="per DOF, the action the plant really executed"
+    )
+
+
+class Action(WireMessage):
+    """Daemon → the tool on ``sonql/{robot}/{behavior}/action``: the set-points to execute."""
+
+    SCHEMA = "sonql.action"
+
+    seq: Count
+    stamp: Stamp = Field(description="the stamp of the observation it answers")
+    actions: PerDof = Field(description="per DOF, the action to execute")
+    ttl: float = Field(gt=0, description="s after stamp; past it the tool should stop acting")
+
+
 # ------------------------------------------------------------------------------------ admin
 
 Scalar = bool | int | float | Text | None
@@ -323,5 +393,8 @@ MESSAGES: tuple[type[WireMessage], ...] = (
     LearnerStats,
     AdminRequest,
     AdminReply,
+    StreamSpec,
+    Observation,
+    Action,
 )
 """Every top-level message, for export and tests."""

@@ -79,7 +79,7 @@ def add_parser(commands: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 def status(args: argparse.Namespace) -> int:
     """List the liveliness tokens and every status reply; 1 if nobody answers."""
-    from plant_sim.uris.node import DEFAULT_LISTEN, zenoh_config
+    from sonqld.bus import DEFAULT_LISTEN, zenoh_config
 
     connect = args.connect or ([] if args.zenoh_config else [DEFAULT_LISTEN])
     conf = zenoh_config(args.zenoh_config, ["tcp/127.0.0.1:0"], connect or None)

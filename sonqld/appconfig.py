@@ -1,10 +1,12 @@
 """The application config shared by `sonqld run`, `sonqld learn` and `sonqld demo`.
 
-One file describes one robot's behaviour: per DOF who controls it (SONQL, the PD reference or
-zero), the SONQL hyper-parameters, the task (state scaling, reward regions), the wall guard,
-and the daemon's, learner's and Zenoh's settings. Daemon and learner read the same `[dofs]`
-table, so the network shape the learner trains is the one the daemon validates. Unknown keys
-are errors; `load` names the offending field.
+One file describes one robot's behaviour: which behaviour (`behavior`, found by `kind` among
+the `sonqld.behaviours` entry points), per DOF who drives it (SONQL, the behaviour's reference
+controller or zero) and how SONQL learns it (`[dofs.NAME.learning]`, the core's
+`LearningSettings`), the behaviour's own settings (`[task]`, checked by the behaviour), and
+the daemon's, learner's and Zenoh's settings. The learner reads only its own tables: each
+stream's spaces and learning settings reach it from the daemon (`schemas.StreamSpec`).
+Unknown keys are errors; `load` names the offending field.
 """
 
 from __future__ import annotations
@@ -12,39 +14,29 @@ from __future__ import annotations
 import fnmatch
 import json
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, Self
+from typing import Any, Literal, NamedTuple, Self
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
-from plant_sim.uris.config import ControllerConfig, Dof, RewardConfig, StateConfig
-from plant_sim.uris.pd import DEFAULT_GAINS
 from schemas import validate_name
-from sonqld.core import SONQLConfig
+from sonqld.behaviours import BehaviourNotFoundError, find
+from sonqld.contract import Behaviour, Strict
+from sonqld.core import LearningSettings, SONQLConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "deploy" / "config"
 """The example configs of a source checkout (deploy/config/)."""
 
-_SETPOINT_LIMITS = {Dof.X: ControllerConfig().surge_limit, Dof.YAW: ControllerConfig().yaw_limit}
 
+class DofConfig(Strict):
+    """One degree of freedom: who drives it and, when SONQL does, how it learns."""
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class DofConfig(_Strict):
-    """One degree of freedom: who drives it and, when SONQL does, with which settings."""
-
-    controller: Literal["sonql", "pd", "zero"] = Field(
-        "sonql", description="sonql learns it; pd holds it with the reference; zero stops it"
+    controller: Literal["sonql", "reference", "zero"] = Field(
+        "sonql",
+        description="sonql learns it; reference: the behaviour's own controller holds it "
+        "(URIS: the PD reference); zero stops it",
     )
-    setpoint_limit: float | None = Field(
-        None, gt=0, description="actions span ± this (m/s, rad/s); default: the plant's clip"
-    )
-    n_actions: int = Field(21, ge=2, le=1001)
-    hidden: tuple[int, ...] = Field((6,), min_length=1, max_length=2)
-    gamma: float = Field(0.9, ge=0, lt=1)
-    epsilon: float = Field(0.3, ge=0, le=1)
     explore_hold: int = Field(
         1,
         ge=1,
@@ -53,92 +45,13 @@ class DofConfig(_Strict):
         "share ε of all actions stays random. A plant slower than one tick barely feels a "
         "one-tick random action, so its effect is hard to learn",
     )
-    density: float = Field(0.3, gt=0, description="τ on normalised (s, a, r)")
-    learn_lost: bool = Field(
-        True,
-        description="learn from transitions that start or end with the target unseen (the "
-        "paper: every transition). The camera reports a lost target at the edge of its last "
-        "sign, a placeholder rather than the DOF's state; and on x the lost-target guard, not "
-        "the learnt policy, drives the surge while it is lost",
-    )
-    update: Literal["batch", "sequential"] = "sequential"
-    learning_rate: float = Field(0.1, gt=0, description="α per sample (summed TD error)")
-    averaging: float = Field(0.0, ge=0, lt=1)
-    value_scale: float = Field(
-        1.0, gt=0, le=1, description="k: the network learns k·Q (see SONQLConfig.value_scale)"
-    )
-    mirror: bool = Field(
-        False, description="also learn from each sample's mirror image (-s, -a, r, -s')"
-    )
-    clip_targets: bool = Field(
-        False, description="clip TD targets to what the bounded reward allows (SONQLConfig)"
-    )
-    action_gap: float = Field(
-        0.0, ge=0, lt=1, description="β: advantage learning's target (SONQLConfig.action_gap)"
-    )
-    n_step: int = Field(
-        1, ge=1, le=10, description="learn n-step returns (SONQLConfig.n_step); 1: the paper"
-    )
-    pd_kp: float | None = Field(
-        None, description="PD gain per unit image position; default plant_sim's tuned one"
-    )
-
-    def limit(self, dof: Dof) -> float:
-        return self.setpoint_limit if self.setpoint_limit is not None else _SETPOINT_LIMITS[dof]
-
-    def kp(self, dof: Dof) -> float:
-        return self.pd_kp if self.pd_kp is not None else DEFAULT_GAINS[dof].kp
-
-    def sonql(self, dof: Dof) -> SONQLConfig:
-        """The core's config: state (position, velocity) in [-1, 1], actions over ± limit."""
-        limit = self.limit(dof)
-        return SONQLConfig(
-            state_low=(-1.0, -1.0),
-            state_high=(1.0, 1.0),
-            action_low=-limit,
-            action_high=limit,
-            n_actions=self.n_actions,
-            hidden=self.hidden,
-            gamma=self.gamma,
-            epsilon=self.epsilon,
-            density=self.density,
-            update=self.update,
-            learning_rate=self.learning_rate,
-            averaging=self.averaging,
-            value_scale=self.value_scale,
-            mirror=self.mirror,
-            clip_targets=self.clip_targets,
-            action_gap=self.action_gap,
-            n_step=self.n_step,
-        )
-
-
-class WallConfig(_Strict):
-    """The fixed "keep off the walls" behaviour, above the learnt one in priority."""
-
-    enabled: bool = True
-    tank_radius: float = Field(2.25, gt=0, description="m, from the tank centre")
-    margin: float = Field(0.45, ge=0, description="m: closer to the wall than this, guard")
-
-
-class LostConfig(_Strict):
-    """The fixed behaviour while the target is not seen, above the learnt ones in priority.
-
-    A lost target gives no distance: its X state reads as the edge it was last seen on, which
-    for a target that left the image sideways is either edge by chance. The PD reference stops
-    surging then; with this on, so does the learnt X. With `search` the learnt yaw, too, does
-    what the PD reference does: it turns towards the side the target was last seen on.
-    """
-
-    enabled: bool = True
-    search: bool = Field(
-        False,
-        description="while the target is lost, turn at the full yaw rate towards the side it "
-        "was last seen on (the PD reference's search); off, the yaw controller keeps driving",
+    learning: LearningSettings = Field(
+        default_factory=LearningSettings,
+        description="the core's settings: network, γ, ε, τ, update rule and extras",
     )
 
 
-class RealtimeConfig(_Strict):
+class RealtimeConfig(Strict):
     """Scheduling of the daemon process (threads started after it inherit it, zenoh's too)."""
 
     policy: Literal["fifo", "rr", "other"] = "fifo"
@@ -160,7 +73,7 @@ class RealtimeConfig(_Strict):
     )
 
 
-class DaemonConfig(_Strict):
+class DaemonConfig(Strict):
     lock_step: bool = Field(
         False,
         description="after publishing a sample, wait for the weights trained on it before "
@@ -176,7 +89,7 @@ class DaemonConfig(_Strict):
     realtime: RealtimeConfig = RealtimeConfig()
 
 
-class LearnerConfig(_Strict):
+class LearnerConfig(Strict):
     streams: str | None = Field(
         None,
         description="key expression of the samples to learn from; default "
@@ -201,23 +114,29 @@ class LearnerConfig(_Strict):
     checkpoint_keep: int = Field(3, ge=1, description="checkpoint generations kept")
 
 
-class ZenohConfig(_Strict):
+class ZenohConfig(Strict):
     config_file: str | None = Field(None, description="a zenoh json5 file, used as it is")
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
 
 
-class AppConfig(_Strict):
+class AppConfig(Strict):
     robot: str = "uris1"
-    behavior: str = "target_following"
-    sample_time: float = Field(0.3, gt=0, description="s, simulated")
-    dofs: dict[Dof, DofConfig] = Field(
-        default_factory=lambda: {Dof.YAW: DofConfig(), Dof.X: DofConfig(controller="pd")}
+    behavior: str = Field(
+        "target_following", description="the behaviour's name in keys (sonql/ROBOT/BEHAVIOR/...)"
     )
-    state: StateConfig = StateConfig()
-    reward: RewardConfig = RewardConfig()
-    wall: WallConfig = WallConfig()
-    lost: LostConfig = LostConfig()
+    kind: str | None = Field(
+        None,
+        description="the installed behaviour (a `sonqld.behaviours` entry point) this one is; "
+        "default: `behavior`. Two behaviours of one kind need two names",
+    )
+    sample_time: float = Field(0.3, gt=0, description="s, simulated")
+    dofs: dict[str, DofConfig] = Field(
+        default_factory=dict, description="per DOF; one not listed is held at zero"
+    )
+    task: dict[str, Any] = Field(
+        default_factory=dict, description="the behaviour's own settings (its `Settings` model)"
+    )
     daemon: DaemonConfig = DaemonConfig()
     learner: LearnerConfig = LearnerConfig()
     zenoh: ZenohConfig = ZenohConfig()
@@ -226,26 +145,72 @@ class AppConfig(_Strict):
     def _names(self) -> Self:
         validate_name(self.robot, "robot")
         validate_name(self.behavior, "behavior")
+        for dof in self.dofs:
+            validate_name(dof, "dof")
         return self
 
-    def learnt(self) -> list[Dof]:
-        """The DOFs SONQL learns, in a fixed order."""
-        return [d for d in Dof if d in self.dofs and self.dofs[d].controller == "sonql"]
-
-    def dof(self, dof: Dof) -> DofConfig:
+    def dof(self, dof: str) -> DofConfig:
         """A DOF's config; one not listed is held at zero."""
         listed = self.dofs.get(dof)  # not .get(dof, DofConfig(...)): that builds one a call
-        return listed if listed is not None else DofConfig(controller="zero")
+        return listed if listed is not None else _ZERO
+
+    def behaviour(self) -> Behaviour:
+        """The behaviour this config describes, its `[task]` checked by it; a ConfigError
+        names what is wrong (not installed, a bad setting, a DOF it does not have)."""
+        name = self.kind or self.behavior
+        try:
+            behaviour = find(name).build(self.robot, self.behavior, self.task)
+        except BehaviourNotFoundError as exc:
+            raise ConfigError(str(exc)) from exc
+        except ValidationError as exc:
+            raise ConfigError(f"task: {_first_error(exc)} (behaviour {name!r})") from exc
+        except ValueError as exc:
+            raise ConfigError(f"behaviour {name!r}: {exc}") from exc
+        unknown = sorted(set(self.dofs) - set(behaviour.dofs))
+        if unknown:
+            raise ConfigError(
+                f"dofs.{unknown[0]}: behaviour {name!r} has no such DOF "
+                f"(its DOFs: {', '.join(behaviour.dofs)})"
+            )
+        for dof in self.learnt(behaviour):
+            try:
+                self.sonql(behaviour, dof)
+            except ValidationError as exc:
+                raise ConfigError(f"dofs.{dof}.learning: {_first_error(exc)}") from exc
+        return behaviour
+
+    def learnt(self, behaviour: Behaviour) -> list[str]:
+        """The DOFs SONQL learns, in the behaviour's order."""
+        return [d for d in behaviour.dofs if self.dof(d).controller == "sonql"]
+
+    def sonql(self, behaviour: Behaviour, dof: str) -> SONQLConfig:
+        """The core's config of one learnt DOF: the behaviour's spaces, the file's settings."""
+        spaces = behaviour.dofs[dof].spaces()
+        return SONQLConfig(**spaces, **self.dof(dof).learning.model_dump())
+
+
+_ZERO = DofConfig(controller="zero")
 
 
 LIVE_FIELDS = (
-    "dofs.*.epsilon",
-    "reward.*",
+    "dofs.*.learning.epsilon",
     "learner.publish_period",
     "learner.stats_period",
     "learner.checkpoint_period",
 )
-"""Dotted config paths (fnmatch patterns) a running process takes over on SIGHUP."""
+"""Dotted config paths (fnmatch patterns) a running process takes over on SIGHUP; the
+behaviour adds its own under `task.` (`Behaviour.live_settings`)."""
+
+
+class Change(NamedTuple):
+    """One config value a reload changed."""
+
+    path: str
+    old: object
+    new: object
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.old} -> {self.new}"
 
 
 def _flat(data: object, prefix: str = "") -> dict[str, object]:
@@ -257,24 +222,28 @@ def _flat(data: object, prefix: str = "") -> dict[str, object]:
     return {prefix.removesuffix("."): data}
 
 
-def live_update(old: AppConfig, new: AppConfig) -> tuple[AppConfig, list[str], list[str]]:
-    """`old` with the LIVE_FIELDS that differ in `new` taken over: (config, applied, ignored).
+def live_update(
+    old: AppConfig, new: AppConfig, task_fields: Sequence[str] = ()
+) -> tuple[AppConfig, list[Change], list[str]]:
+    """`old` with the live fields that differ in `new` taken over: (config, applied, ignored).
 
-    `applied` reads "path: old -> new"; `ignored` lists changed paths that need a restart.
+    Live are LIVE_FIELDS and the behaviour's `task_fields` (its `live_settings`); `ignored`
+    lists the changed paths that need a restart.
     """
+    live = (*LIVE_FIELDS, *(f"task.{f}" for f in task_fields))
     a, b = _flat(old.model_dump(mode="json")), _flat(new.model_dump(mode="json"))
     merged = old.model_dump(mode="json")
     applied, ignored = [], []
     for path in sorted(set(a) | set(b)):
         if a.get(path) == b.get(path):
             continue
-        if path in a and path in b and any(fnmatch.fnmatchcase(path, p) for p in LIVE_FIELDS):
+        if path in a and path in b and any(fnmatch.fnmatchcase(path, p) for p in live):
             node = merged
             *parents, leaf = path.split(".")
             for part in parents:
                 node = node[part]
             node[leaf] = b[path]
-            applied.append(f"{path}: {a[path]} -> {b[path]}")
+            applied.append(Change(path, a[path], b[path]))
         else:
             ignored.append(path)
     return AppConfig.model_validate(merged), applied, ignored
@@ -300,11 +269,14 @@ def load(path: str | Path, overrides: dict[str, object] | None = None) -> AppCon
     try:
         return AppConfig.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        field = ".".join(str(part) for part in first["loc"]) or "(top level)"
-        fix = first["msg"]
-        if first["type"] == "extra_forbidden":
-            fix = (
-                "unknown field: remove it or fix its spelling (sonqld's fields: docs/operations.md)"
-            )
-        raise ConfigError(f"{p}: {field}: {fix}") from exc
+        raise ConfigError(f"{p}: {_first_error(exc)}") from exc
+
+
+def _first_error(exc: ValidationError) -> str:
+    """`field.path: what to fix` for the first of pydantic's errors."""
+    first = exc.errors()[0]
+    field = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    fix = first["msg"]
+    if first["type"] == "extra_forbidden":
+        fix = "unknown field: remove it or fix its spelling (sonqld's fields: docs/operations.md)"
+    return f"{field}: {fix}"

@@ -11,6 +11,7 @@ go through an advanced publisher with a cache and miss detection, ready for reco
 
 from __future__ import annotations
 
+import json
 import struct
 import time
 from collections.abc import Callable
@@ -19,13 +20,40 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from plant_sim.uris.node import DEFAULT_LISTEN, zenoh_config
 from sonqld.appconfig import ZenohConfig
 
 SAMPLE_CACHE = 1024
 """Learning samples a daemon keeps for a learner that missed some (about 5 minutes)."""
 
 _STAMP = struct.Struct("<q")
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+"""Where the plant listens by default and the daemon and learner connect (loopback)."""
+
+
+def zenoh_config(
+    config_file: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+) -> zenoh.Config:
+    """A Zenoh json5 file if given, else a loopback peer with multicast scouting off.
+
+    `listen`/`connect` endpoints override the file's. Without a file the node listens on
+    DEFAULT_LISTEN, or, when told only where to connect, on a free loopback port (never on
+    every interface, Zenoh's own default).
+    """
+    if config_file:
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        listen = listen or ["tcp/127.0.0.1:0" if connect else DEFAULT_LISTEN]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
 
 
 def session_config(zc: ZenohConfig) -> zenoh.Config:

@@ -80,13 +80,17 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="directory for summary.json and logs")
 
 
-def _load(path: Path, log_level: str) -> AppConfig:
-    """The config, or exit 2 naming the bad field."""
+def _load(path: Path, log_level: str, daemon: bool = False) -> AppConfig:
+    """The config, or exit 2 naming the bad field; the daemon's also has its behaviour checked
+    (installed, its settings and DOFs valid): refused here, before anything says READY."""
     logging.basicConfig(
         level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     try:
-        return load(path)
+        cfg = load(path)
+        if daemon:
+            cfg.behaviour()
+        return cfg
     except ConfigError as exc:
         print(f"sonqld: invalid config: {exc}", file=sys.stderr)
         raise SystemExit(2) from exc
@@ -116,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         from sonqld.daemon import serve
 
-        cfg = _load(args.config, args.log_level)
+        cfg = _load(args.config, args.log_level, daemon=True)
         exit_now(asyncio.run(serve(cfg, args.metrics, lambda: load(args.config))))
     if args.command == "learn":
         from sonqld.learner import check_device

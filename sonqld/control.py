@@ -7,8 +7,10 @@ weights trained on the tick's sample (`sonqld.daemon` does the waiting, never th
 - `act(lateness)`: phase 4: the behaviours' set-points by priority (the wall and lost-target
   guards over the learnt or held DOF controllers), the velocity command and one telemetry
   message per learnt DOF.
-`stale(...)` replaces both when no valid reading came for too long: zero velocity, no sample,
-and the next sample only from the next two consecutive valid readings.
+`stale(...)` replaces both when no valid reading came for too long: zero set-points, no
+sample, and the next sample only from the next two consecutive valid readings.
+The behaviour (`sonqld.contract.Behaviour`) turns readings into states and rewards and
+set-points into the plant's command; this class knows no plant.
 Weights are validated by `check_weights` (any thread) and swapped in by `install_weights`
 (the loop's thread, between ticks).
 """
@@ -21,16 +23,14 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from plant_sim.uris.camera import Detection
-from plant_sim.uris.config import ControllerConfig, Dof, UrisConfig
-from plant_sim.uris.pd import PdController, PdGains
-from plant_sim.uris.task import reward, state
-from schemas import LearningSample, SensorReading, Telemetry, VelocityCommand, Weights
-from sonqld.appconfig import AppConfig
+from schemas import LearningSample, Telemetry, Weights, WireMessage
+from sonqld.appconfig import AppConfig, Change
+from sonqld.contract import Behaviour
 from sonqld.core import Layers, q_values
 from sonqld.core.config import SONQLConfig
 from sonqld.core.policy import epsilon_greedy_one, run_start_probability
@@ -81,12 +81,8 @@ class _Learnt:
     """Versions up to this are old; reset when the learner goes (its successor counts anew)."""
     weights_stamp: float = -math.inf
     seq: int = 0
-    state: tuple[float, float] | None = None
+    state: tuple[float, ...] | None = None
     """The state of the current reading, once sensed; the s of the next sample."""
-    seen: bool = False
-    """Whether the target was visible in that reading."""
-    learn_lost: bool = True
-    """Publish samples that start or end with the target unseen (`DofConfig.learn_lost`)."""
     reward: float | None = None
     rewards: deque[float] = field(default_factory=lambda: deque(maxlen=AVERAGE_WINDOW))
     proposed: float | None = None
@@ -104,124 +100,138 @@ class Decision:
     reads changes between the tick and that use: the loop's thread does both.
     """
 
-    command: VelocityCommand
-    build_telemetry: Callable[[], dict[Dof, Telemetry]] = field(repr=False)
+    command: WireMessage
+    build_telemetry: Callable[[], dict[str, Telemetry]] = field(repr=False)
 
     @cached_property
-    def telemetry(self) -> dict[Dof, Telemetry]:
+    def telemetry(self) -> dict[str, Telemetry]:
         return self.build_telemetry()
 
 
 class Controller:
     """All behaviours of one robot for one tick at a time; see the module docstring."""
 
-    def __init__(self, cfg: AppConfig, seed: int | None = None) -> None:
+    def __init__(self, cfg: AppConfig, behaviour: Behaviour, seed: int | None = None) -> None:
         self.cfg = cfg
+        self.behaviour = behaviour
         self.rng = np.random.default_rng(cfg.daemon.seed if seed is None else seed)
-        self.learnt: dict[Dof, _Learnt] = {}
-        for dof in cfg.learnt():
-            sc = cfg.dof(dof).sonql(dof)
+        self.learnt: dict[str, _Learnt] = {}
+        for dof in cfg.learnt(behaviour):
+            sc = cfg.sonql(behaviour, dof)
             self.learnt[dof] = _Learnt(
                 config=sc,
                 epsilon=sc.epsilon,
                 hold=cfg.dof(dof).explore_hold,
-                learn_lost=cfg.dof(dof).learn_lost,
                 actions=sc.actions(),
                 scaled_actions=sc.scale_action(sc.actions()),
             )
-        limits = ControllerConfig(
-            surge_limit=cfg.dof(Dof.X).limit(Dof.X), yaw_limit=cfg.dof(Dof.YAW).limit(Dof.YAW)
-        )
-        self._pd = PdController(
-            UrisConfig(state=cfg.state, controller=limits),
-            {d: PdGains(kp=cfg.dof(d).kp(d), kd=0.0) for d in Dof},
-            n_actions=cfg.dof(Dof.X).n_actions,
-        )
+        self._limits = {d: (s.action_low, s.action_high) for d, s in behaviour.dofs.items()}
+        self.reading_topic = behaviour.reading_key.rsplit("/", 1)[-1]
+        """The reading key's last chunk, the prefix of its rejection counters (`sensors`)."""
         self.tick = 0
         self.command_seq = 0
         self.rejections: Counter[str] = Counter()
         self.learner_alive = False
-        self.detection: Detection | None = None
-        self.reading: SensorReading | None = None
+        self.reading: Any = None
+        """The last reading sensed (the behaviour's `reading_type`)."""
         self.last_seq = -1
         self.stale_reason = ""
 
     # -- weights -------------------------------------------------------------------------
 
-    def install_weights(self, dof: Dof, layers: Layers, version: int, stamp: float) -> bool:
+    def install_weights(self, dof: str, layers: Layers, version: int, stamp: float) -> bool:
         """Swap in already checked weights if they are newer; False (and counted) if not."""
         slot = self.learnt.get(dof)
         if slot is None:
-            self.rejections[f"weights/{dof.value}:not_learnt"] += 1
+            self.rejections[f"weights/{dof}:not_learnt"] += 1
             return False
         if version <= slot.floor:
-            self.rejections[f"weights/{dof.value}:old_version"] += 1
+            self.rejections[f"weights/{dof}:old_version"] += 1
             return False
         slot.layers, slot.version, slot.floor, slot.weights_stamp = layers, version, version, stamp
         return True
 
-    def learner_gone(self) -> None:
-        """Keep the last weights, but take the next learner's versions whatever they are."""
-        for slot in self.learnt.values():
-            slot.floor = 0
+    def set_learner_alive(self, alive: bool) -> None:
+        """A learner's token came or went; when it goes, keep the last weights, but take the
+        next learner's versions whatever they are."""
+        self.learner_alive = alive
+        if not alive:
+            for slot in self.learnt.values():
+                slot.floor = 0
 
-    def weights_cover(self, stamp: float, dofs: Iterable[Dof]) -> bool:
+    # -- settings ------------------------------------------------------------------------
+
+    def set_epsilon(self, dof: str, epsilon: float) -> float:
+        """Explore with probability `epsilon` on `dof` from the next tick; the old value."""
+        slot = self.learnt[dof]
+        old, slot.epsilon = slot.epsilon, epsilon
+        return old
+
+    def reconfigure(self, cfg: AppConfig, changes: Iterable[Change]) -> None:
+        """Take over a reloaded config's live `changes` (`appconfig.live_update`)."""
+        self.cfg = cfg
+        paths = {c.path for c in changes}
+        for dof in self.learnt:
+            if f"dofs.{dof}.learning.epsilon" in paths:
+                self.set_epsilon(dof, cfg.dof(dof).learning.epsilon)
+        if any(p.startswith("task.") for p in paths):
+            self.behaviour.reconfigure(self.behaviour.Settings.model_validate(cfg.task))
+
+    def plant_restarted(self) -> None:
+        """The readings were stale: a restarted plant counts its readings from 0 again."""
+        self.last_seq = -1
+
+    def weights_cover(self, stamp: float, dofs: Iterable[str]) -> bool:
         """Each of `dofs` acts on weights trained on the sample stamped `stamp` or later."""
         return all(self.learnt[d].weights_stamp >= stamp for d in dofs)
 
     # -- the tick ------------------------------------------------------------------------
 
-    def accept(self, reading: SensorReading) -> bool:
-        """Whether `reading` is new and complete; repeats (same seq) are ignored silently."""
+    def accept(self, reading: Any) -> bool:
+        """Whether `reading` is new and usable; repeats (same seq) are ignored silently."""
         if reading.seq <= self.last_seq:
             return False
-        if any(d.value not in reading.dofs for d in Dof):
-            self.rejections["sensors:missing_dof"] += 1
+        why = self.behaviour.check(reading)
+        if why is not None:
+            self.rejections[f"{self.reading_topic}:{why}"] += 1
             return False
         return True
 
-    def sense(self, reading: SensorReading) -> dict[Dof, LearningSample]:
+    def sense(self, reading: Any) -> dict[str, LearningSample]:
         """Phases 1-2: new states and rewards; the finished transition of each learnt DOF.
 
-        A DOF with `learn_lost` off gets no sample for a transition with the target unseen
-        at either end (its reward still counts in the average).
+        A transition the behaviour says not to learn gets no sample (its reward still counts
+        in the average); what the plant says it executed is the sample's action.
         """
         self.last_seq, self.reading, self.stale_reason = reading.seq, reading, ""
-        det = Detection(
-            visible=reading.target_visible,
-            position=(reading.dofs[Dof.X.value].position, reading.dofs[Dof.YAW.value].position),
-            velocity=(reading.dofs[Dof.X.value].velocity, reading.dofs[Dof.YAW.value].velocity),
-        )
-        self.detection = det
-        samples: dict[Dof, LearningSample] = {}
+        sensed = self.behaviour.sense(reading, list(self.learnt))
+        samples: dict[str, LearningSample] = {}
         for dof, slot in self.learnt.items():
-            ego = reading.vehicle_velocity.get(dof.value)
-            s_next = state(det, dof, self.cfg.state, ego)
-            r = reward(det.position[dof.axis], det.visible, self.cfg.reward)
+            now = sensed[dof]
             if slot.state is not None and slot.executed is not None:
-                slot.reward = r
-                slot.rewards.append(r)
-                if slot.learn_lost or (slot.seen and det.visible):
-                    # What the plant says it ran is what was executed (saturation, time-outs).
-                    executed = reading.applied_setpoints.get(dof.value, slot.executed)
+                slot.reward = now.reward
+                slot.rewards.append(now.reward)
+                if now.learn:
+                    executed = slot.executed if now.executed is None else now.executed
                     samples[dof] = LearningSample(
                         seq=slot.seq,
                         stamp=reading.stamp,
                         state=list(slot.state),
                         action=executed,
-                        reward=r,
-                        next_state=list(s_next),
+                        reward=now.reward,
+                        next_state=list(now.state if now.end_state is None else now.end_state),
+                        terminal=now.terminal,
                     )
                     slot.seq += 1
-            slot.state, slot.seen = s_next, det.visible
+            slot.state = now.state
         return samples
 
     def act(self, lateness: float) -> Decision:
         """Phase 4 on the last sensed reading: propose, arbitrate, command, report."""
-        assert self.reading is not None and self.detection is not None, "act before sense"
-        proposed = {dof: self._propose(dof) for dof in Dof}
+        assert self.reading is not None, "act before sense"
+        proposed = {dof: self._propose(dof) for dof in self.behaviour.dofs}
         executed = dict(proposed)
-        overrides = self._wall_guard(executed) | self._lost_guard(executed)
+        overrides = self.behaviour.guard(executed)
         for dof, slot in self.learnt.items():
             slot.proposed, slot.executed = proposed[dof], executed[dof]
         tick, stamp = self.tick, self.reading.stamp
@@ -237,11 +247,12 @@ class Controller:
     def stale(self, stamp: float, lateness: float, reason: str) -> Decision:
         """No valid reading for too long: stop, forget the transition, say why."""
         self.stale_reason = reason
+        self.behaviour.forget()
         for slot in self.learnt.values():
             slot.state = slot.proposed = slot.executed = None
         tick = self.tick
         return Decision(
-            self._command(dict.fromkeys(Dof, 0.0), stamp),
+            self._command(dict.fromkeys(self.behaviour.dofs, 0.0), stamp),
             lambda: {
                 dof: self._telemetry(slot, tick, lateness, "stale_sensor", reason, stamp)
                 for dof, slot in self.learnt.items()
@@ -250,12 +261,11 @@ class Controller:
 
     # -- behaviours ----------------------------------------------------------------------
 
-    def _propose(self, dof: Dof) -> float:
-        assert self.detection is not None
+    def _propose(self, dof: str) -> float:
         slot = self.learnt.get(dof)
-        mode = self.cfg.dof(dof).controller
         if slot is None:
-            return 0.0 if mode == "zero" else self._pd.act(dof, self.detection)
+            zero = self.cfg.dof(dof).controller == "zero"
+            return 0.0 if zero else self.behaviour.reference(dof)
         if slot.layers is None:  # nothing learnt yet: explore
             return float(slot.actions[self.rng.integers(slot.actions.size)])
         if slot.held > 0 and slot.epsilon > 0.0 and slot.proposed is not None:
@@ -269,37 +279,7 @@ class Controller:
         slot.held = slot.hold - 1 if random else 0
         return float(slot.actions[choice])
 
-    def _wall_guard(self, setpoints: dict[Dof, float]) -> dict[Dof, str]:
-        """Near the tank wall and facing it, no forward surge; why, per DOF it overrode."""
-        wall, pose = self.cfg.wall, self.reading.pose if self.reading else None
-        if not wall.enabled or pose is None or setpoints[Dof.X] <= 0.0:
-            return {}
-        r = math.hypot(pose.x, pose.y)
-        facing_out = math.cos(pose.yaw - math.atan2(pose.y, pose.x)) > 0.0
-        if r < wall.tank_radius - wall.margin or not facing_out:
-            return {}
-        setpoints[Dof.X] = 0.0
-        return {Dof.X: "wall guard: stopped surging towards the tank wall"}
-
-    def _lost_guard(self, setpoints: dict[Dof, float]) -> dict[Dof, str]:
-        """Target lost: no surge and, with `search`, a full-rate turn towards the side it
-        was last seen on; why, per DOF it overrode."""
-        assert self.detection is not None
-        lost, det = self.cfg.lost, self.detection
-        if not lost.enabled or det.visible:
-            return {}
-        why: dict[Dof, str] = {}
-        if setpoints[Dof.X] != 0.0:
-            setpoints[Dof.X] = 0.0
-            why[Dof.X] = "target lost: stopped surging until it is seen again"
-        if lost.search:
-            turn = math.copysign(self.cfg.dof(Dof.YAW).limit(Dof.YAW), det.position[Dof.YAW.axis])
-            if setpoints[Dof.YAW] != turn:
-                setpoints[Dof.YAW] = turn
-                why[Dof.YAW] = "target lost: turning towards the side it was last seen on"
-        return why
-
-    def _mode(self, dof: Dof, slot: _Learnt, overrides: dict[Dof, str]) -> tuple[str, str]:
+    def _mode(self, dof: str, slot: _Learnt, overrides: dict[str, str]) -> tuple[str, str]:
         if dof in overrides:
             return "override", overrides[dof]
         if slot.layers is None:
@@ -311,15 +291,14 @@ class Controller:
 
     # -- messages ------------------------------------------------------------------------
 
-    def _command(self, setpoints: dict[Dof, float], stamp: float) -> VelocityCommand:
-        """The command, every set-point clamped to its DOF's configured limit."""
-        limits = {d: self.cfg.dof(d).limit(d) for d in setpoints}
-        cmd = VelocityCommand(
-            seq=self.command_seq,
-            stamp=stamp,
-            setpoints={d.value: min(max(v, -limits[d]), limits[d]) for d, v in setpoints.items()},
-            ttl=self.cfg.daemon.command_ttl * self.cfg.sample_time,
-            source=self.cfg.behavior,
+    def _command(self, setpoints: dict[str, float], stamp: float) -> WireMessage:
+        """The command, every set-point clamped to its DOF's action range."""
+        limits = self._limits
+        cmd = self.behaviour.command(
+            {str(d): min(max(v, limits[d][0]), limits[d][1]) for d, v in setpoints.items()},
+            self.command_seq,
+            stamp,
+            self.cfg.daemon.command_ttl * self.cfg.sample_time,
         )
         self.command_seq += 1
         self.tick += 1

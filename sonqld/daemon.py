@@ -48,24 +48,22 @@ from typing import Any, NamedTuple
 import numpy as np
 import zenoh
 
-from plant_sim.uris.config import Dof
 from schemas import (
     AdminReply,
     DecodeError,
-    PlantTopic,
-    SensorReading,
     StreamId,
+    StreamSpec,
     StreamTopic,
     Weights,
     admin_pattern,
     alive_key,
     decode,
     encode,
-    plant_key,
     stream_key,
 )
 from sonqld import admin, bus
 from sonqld.appconfig import AppConfig, RealtimeConfig, live_update
+from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, WeightsRejected, check_weights
 from sonqld.core import Layers
 from sonqld.rejections import Rejections
@@ -101,6 +99,18 @@ def apply_realtime(rt: RealtimeConfig) -> tuple[bool, str]:
     return True, note
 
 
+def stream_spec(cfg: AppConfig, behaviour: Behaviour, dof: str) -> StreamSpec:
+    """What the stream of `dof` learns, for the learners (`schemas.StreamSpec`)."""
+    spec = behaviour.dofs[dof]
+    return StreamSpec(
+        kind=cfg.kind or cfg.behavior,
+        sample_time=cfg.sample_time,
+        state_names=list(spec.state_names),
+        action_unit=spec.action_unit,
+        sonql=cfg.sonql(behaviour, dof).model_dump(mode="json"),
+    )
+
+
 def percentiles(seconds: Collection[float]) -> dict[str, float | int]:
     """Count, p50, p99 and max in ms: the form every real-time figure is reported in."""
     if not seconds:
@@ -124,7 +134,7 @@ class _PendingTick(NamedTuple):
 
     arrival: float
     stamp: float
-    dofs: frozenset[Dof]
+    dofs: frozenset[str]
 
 
 @dataclass
@@ -183,13 +193,14 @@ class Daemon:
     def __init__(
         self,
         cfg: AppConfig,
+        behaviour: Behaviour,
         session: zenoh.Session,
         metrics: Metrics,
         reload: Callable[[], AppConfig] | None = None,
     ) -> None:
         self.cfg = cfg
         self.loop = asyncio.get_running_loop()
-        self.ctl = Controller(cfg)
+        self.ctl = Controller(cfg, behaviour)
         self.metrics = metrics
         self.rejections = Rejections(log, self.ctl.rejections)
         self.reload = reload
@@ -197,8 +208,14 @@ class Daemon:
         self.last_reload = ""
         self.stopped = asyncio.Event()
         robot = cfg.robot
-        self.streams = {d: StreamId(robot, cfg.behavior, d.value) for d in self.ctl.learnt}
-        self._cmd = session.declare_publisher(plant_key(robot, PlantTopic.VELOCITY_COMMAND))
+        self.streams = {d: StreamId(robot, cfg.behavior, d) for d in self.ctl.learnt}
+        self._cmd = session.declare_publisher(behaviour.command_key)
+        self._specs = {
+            d: bus.latest_publisher(session, stream_key(s, StreamTopic.SPEC))
+            for d, s in self.streams.items()
+        }
+        for d, publisher in self._specs.items():
+            publisher.put(encode(stream_spec(cfg, behaviour, d)))
         self._samples = {
             d: bus.stream_publisher(session, stream_key(s, StreamTopic.SAMPLES))
             for d, s in self.streams.items()
@@ -210,15 +227,15 @@ class Daemon:
         self._pending: _PendingTick | None = None
         self._pending_timer: asyncio.TimerHandle | None = None
         self._watchdog: asyncio.TimerHandle | None = None
-        self._published: dict[Dof, float] = {}
+        self._published: dict[str, float] = {}
         """Per DOF: when the weights swapped in since the last tick were published."""
         self._stale_since: float | None = None
         self._sample_period = cfg.sample_time / cfg.daemon.time_scale
         self._clocked = not cfg.daemon.lock_step
         """Ticks on the daemon's own clock (real/scaled time), not on each reading."""
-        self._latest: tuple[SensorReading, float, str] | None = None
+        self._latest: tuple[Any, float, str] | None = None
         """Newest decoded reading (reading, arrival, source): written by Zenoh's thread."""
-        self._used: tuple[SensorReading, float, str] | None = None
+        self._used: tuple[Any, float, str] | None = None
         self._arrived = threading.Event()
         """Set by Zenoh's thread after each new reading: ends the tick's wait for it."""
         self._waiting = False
@@ -239,8 +256,10 @@ class Daemon:
         self._last_ping = 0.0
         self._declared: list[Any] = []
         """Zenoh entities to undeclare on close."""
-        sensors = plant_key(robot, PlantTopic.SENSORS)
-        self._declared.append(session.declare_subscriber(sensors, self._reading_callback(sensors)))
+        readings = behaviour.reading_key
+        self._declared.append(
+            session.declare_subscriber(readings, self._reading_callback(readings, behaviour))
+        )
         for d, s in self.streams.items():
             key = stream_key(s, StreamTopic.WEIGHTS)
             self._declared.append(bus.latest_subscriber(session, key, self._weights_callback(d)))
@@ -256,15 +275,18 @@ class Daemon:
 
     # -- Zenoh's threads: decode, check, hand over -----------------------------------------
 
-    def _reading_callback(self, key: str) -> Callable[[zenoh.Sample], None]:
+    def _reading_callback(self, key: str, behaviour: Behaviour) -> Callable[[zenoh.Sample], None]:
+        reading_type = behaviour.reading_type
+        topic = self.ctl.reading_topic
+
         def callback(sample: zenoh.Sample) -> None:
             arrival = time.monotonic()
             info = sample.source_info
             source = str(info.source_id) if info is not None and info.source_id else ""
             try:
-                reading = decode(key, sample.payload.to_bytes(), SensorReading)
+                reading = decode(key, sample.payload.to_bytes(), reading_type)
             except DecodeError as exc:
-                self._threadsafe(self._reject, f"sensors:{exc.reason}")
+                self._threadsafe(self._reject, f"{topic}:{exc.reason}")
                 return
             if self._clocked:
                 self._latest = (reading, arrival, source)  # one reference swap: atomic
@@ -278,7 +300,7 @@ class Daemon:
 
         return callback
 
-    def _weights_callback(self, dof: Dof) -> Callable[[zenoh.Sample], None]:
+    def _weights_callback(self, dof: str) -> Callable[[zenoh.Sample], None]:
         key = stream_key(self.streams[dof], StreamTopic.WEIGHTS)
         config = self.ctl.learnt[dof].config
 
@@ -288,7 +310,7 @@ class Daemon:
                 msg = decode(key, sample.payload.to_bytes(), Weights)
                 layers = check_weights(msg, config)
             except (DecodeError, WeightsRejected) as exc:
-                self._threadsafe(self._reject, f"weights/{dof.value}:{exc.reason}")
+                self._threadsafe(self._reject, f"weights/{dof}:{exc.reason}")
                 return
             published = time.monotonic() - (age or 0.0)
             self._threadsafe(self.on_weights, dof, layers, msg.version, msg.stamp, published)
@@ -310,9 +332,7 @@ class Daemon:
     def _set_learner_alive(self, alive: bool) -> None:
         if alive != self.ctl.learner_alive:
             log.info("learner %s", "up" if alive else "gone: keeping the last good weights")
-        if not alive:
-            self.ctl.learner_gone()
-        self.ctl.learner_alive = alive
+        self.ctl.set_learner_alive(alive)
 
     def _on_query(self, query: zenoh.Query) -> None:
         """Zenoh's thread: status and ε are the daemon's; the loop answers, this replies."""
@@ -332,7 +352,7 @@ class Daemon:
 
         def on_loop() -> None:
             done.set_result(
-                [(k, self._admin(req.command, req.value, Dof(sid.dof))) for sid, k in targets]
+                [(k, self._admin(req.command, req.value, sid.dof)) for sid, k in targets]
             )
 
         self._threadsafe(on_loop)
@@ -344,21 +364,20 @@ class Daemon:
         for reply_key, msg in replies:
             admin.reply(query, reply_key, msg)
 
-    def _admin(self, command: str, value: float | None, dof: Dof) -> AdminReply:
-        slot = self.ctl.learnt[dof]
+    def _admin(self, command: str, value: float | None, dof: str) -> AdminReply:
         message = "daemon"
         if command == "epsilon" and value is not None:
-            log.info("%s: epsilon %g -> %g (admin)", dof.value, slot.epsilon, value)
-            message = f"epsilon {slot.epsilon:g} -> {value:g}"
-            slot.epsilon = value
+            old = self.ctl.set_epsilon(dof, value)
+            log.info("%s: epsilon %g -> %g (admin)", dof, old, value)
+            message = f"epsilon {old:g} -> {value:g}"
         return AdminReply(ok=True, message=message, status=self.status(dof))
 
-    def status(self, dof: Dof) -> dict[str, bool | int | float | str | None]:
+    def status(self, dof: str) -> dict[str, bool | int | float | str | None]:
         slot = self.ctl.learnt[dof]
         return {
             "role": "daemon",
             "pid": os.getpid(),
-            "stream": dof.value,
+            "stream": dof,
             "tick": self.ctl.tick,
             "epsilon": slot.epsilon,
             "weights_version": slot.version,
@@ -381,19 +400,17 @@ class Daemon:
             log.error("SIGHUP: config not reloaded: %s", exc)
             notify(ready=True, status=f"reload failed: {exc}")
             return
-        merged, applied, ignored = live_update(self.cfg, new)
-        for dof, slot in self.ctl.learnt.items():
-            if any(a.startswith(f"dofs.{dof.value}.epsilon:") for a in applied):
-                slot.epsilon = merged.dof(dof).epsilon
-        self.cfg = self.ctl.cfg = merged
-        self.last_reload = "; ".join(applied) or "nothing changed live"
+        merged, applied, ignored = live_update(self.cfg, new, self.ctl.behaviour.live_settings)
+        self.ctl.reconfigure(merged, applied)
+        self.cfg = merged
+        self.last_reload = "; ".join(map(str, applied)) or "nothing changed live"
         log.info("SIGHUP: %s", self.last_reload)
         if ignored:
             log.warning("SIGHUP: changed but needs a restart: %s", ", ".join(ignored))
         notify(ready=True, status=f"reloaded: {self.last_reload}")
 
     def on_weights(
-        self, dof: Dof, layers: Layers, version: int, stamp: float, published: float
+        self, dof: str, layers: Layers, version: int, stamp: float, published: float
     ) -> None:
         if not self.ctl.install_weights(dof, layers, version, stamp):
             return
@@ -402,11 +419,11 @@ class Daemon:
         if pending is not None and self.ctl.weights_cover(pending.stamp, pending.dofs):
             self._finish()
 
-    def on_reading(self, reading: SensorReading, arrival: float, source: str = "") -> None:
+    def on_reading(self, reading: Any, arrival: float, source: str = "") -> None:
         if self._stale_since is not None:
-            self.ctl.last_seq = -1  # the plant was gone: a restarted one counts from 0 again
+            self.ctl.plant_restarted()  # the plant was gone: a restarted one counts from 0 again
         elif reading.seq < self.ctl.last_seq:
-            self._reject("sensors:replayed")
+            self._reject(f"{self.ctl.reading_topic}:replayed")
             return
         if self._pending is not None or not self.ctl.accept(reading):
             return
@@ -516,9 +533,7 @@ class Daemon:
         if latest is not None and latest is not self._used:
             self._tick_on(latest, time.monotonic(), -math.inf)
 
-    def _tick_on(
-        self, latest: tuple[SensorReading, float, str], start: float, waited_from: float
-    ) -> None:
+    def _tick_on(self, latest: tuple[Any, float, str], start: float, waited_from: float) -> None:
         """Tick on `latest`; lateness from its arrival, or from when the wait began if later."""
         self._used = latest
         self.metrics.tick(start, start - max(latest[1], waited_from))
@@ -572,7 +587,8 @@ class Daemon:
         self._disarm_watchdog()
         if self._tick_timer is not None:
             self._tick_timer.cancel()
-        for d in [*self._declared, self._cmd, *self._samples.values(), *self._telemetry.values()]:
+        publishers = [self._cmd, *self._specs.values(), *self._samples.values()]
+        for d in [*self._declared, *publishers, *self._telemetry.values()]:
             d.undeclare()
 
 
@@ -582,17 +598,18 @@ async def serve(
     reload: Callable[[], AppConfig] | None = None,
 ) -> int:
     """Run the daemon until SIGTERM/SIGINT; SIGHUP calls `reload` and applies what it can."""
+    behaviour = cfg.behaviour()  # checked by the CLI before: here it cannot fail
     granted, note = apply_realtime(cfg.daemon.realtime)
     (log.info if granted else log.warning)("real-time: %s", note)
     metrics = Metrics(keep=None if metrics_path else RECENT_TICKS, realtime=note)
     loop = asyncio.get_running_loop()
     session = bus.open_session(cfg.zenoh)
     try:
-        daemon = Daemon(cfg, session, metrics, reload)
+        daemon = Daemon(cfg, behaviour, session, metrics, reload)
         loop.add_signal_handler(signal.SIGTERM, daemon.stopped.set)
         loop.add_signal_handler(signal.SIGINT, daemon.stopped.set)
         loop.add_signal_handler(signal.SIGHUP, daemon.on_sighup)
-        learnt = ", ".join(d.value for d in daemon.ctl.learnt) or "nothing"
+        learnt = ", ".join(daemon.ctl.learnt) or "nothing"
         log.info("daemon %s up, learning %s", cfg.robot, learnt)
         notify(ready=True, status=f"learning {learnt}; real-time: {note}")
         await daemon.stopped.wait()

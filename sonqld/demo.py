@@ -27,7 +27,9 @@ from typing import Any
 
 import zenoh
 
-from plant_sim.uris.config import Dof, UrisConfig
+from plant_sim.uris.config import UrisConfig
+from plant_sim.uris.node import UrisPlant
+from plant_sim.uris.pd import evaluate as evaluate_pd
 from schemas import (
     DecodeError,
     LearnerStats,
@@ -272,19 +274,19 @@ def summarise(
     cfg: AppConfig, args: argparse.Namespace, progress: Progress, metrics: Path, wall: float
 ) -> dict[str, object]:
     """The reward curves, greedy and PD evaluation on the same target motion, real-time data."""
-    uris = UrisConfig()
-    layers: dict[Dof, Layers] = {}
-    for dof in cfg.learnt():
-        w = progress.weights.get(dof.value)
+    behaviour = cfg.behaviour()
+    learnt = cfg.learnt(behaviour)
+    layers: dict[str, Layers] = {}
+    for dof in learnt:
+        w = progress.weights.get(dof)
         if w is not None:
-            layers[dof] = check_weights(w, cfg.dof(dof).sonql(dof))
-    pd = episode.pd_reference(uris, args.seed, EVAL_SAMPLES)
+            layers[dof] = check_weights(w, cfg.sonql(behaviour, dof))
+    pd = evaluate_pd(UrisConfig(), args.seed, EVAL_SAMPLES)
     evaluation = {}
-    if len(layers) == len(cfg.learnt()):
-        greedy = episode.evaluate(cfg, uris, args.seed, EVAL_SAMPLES, layers)
+    if len(layers) == len(learnt):
+        greedy = episode.evaluate(cfg, UrisPlant(), args.seed, EVAL_SAMPLES, layers)
         evaluation = {
-            d.value: {"greedy": greedy[d], "pd": pd[d], "ratio": greedy[d] / pd[d]}
-            for d in cfg.learnt()
+            d: {"greedy": greedy[d], "pd": pd[d], "ratio": greedy[d] / pd[d]} for d in learnt
         }
     rt = json.loads(metrics.read_text())["summary"] if metrics.exists() else {}
     return {

@@ -2,41 +2,50 @@
 
 This is exactly what the three processes do over Zenoh in lock-step (the plant advances one
 sample per command, the learner does `sweeps` sweeps per sample and publishes, the daemon acts
-on the weights trained on its last sample), without the bus. The parity benchmark runs it for
-many seeds; the integration test checks a Zenoh run against it; the demo uses `evaluate` to
-score the learnt policy greedily against the PD reference on the same target motion.
+on the weights trained on its last sample), without the bus. The parity benchmarks run it for
+many seeds; the integration tests check a Zenoh run against it; the demo uses `evaluate` to
+score the learnt policy greedily. Any behaviour, any `Plant`: URIS's is
+`plant_sim.uris.node.UrisPlant`, the mountain car's `plant_sim.mountain_car_node.MountainCarPlant`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from plant_sim.uris.config import Dof, UrisConfig
-from plant_sim.uris.node import sensor_reading
-from plant_sim.uris.pd import evaluate as evaluate_pd
-from plant_sim.uris.sim import UrisSim
 from schemas import StreamId, StreamTopic, stream_key
 from sonqld.appconfig import AppConfig
+from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, check_weights
 from sonqld.core import Layers, SONQLConfig
 from sonqld.learning import StreamLearner, stream_seed
 
 
-def stream_of(cfg: AppConfig, dof: Dof) -> StreamId:
-    return StreamId(cfg.robot, cfg.behavior, dof.value)
+class Plant(Protocol):
+    """A plant driven one command at a time, as `plant-sim ... --lock-step` is over Zenoh."""
+
+    def reset(self, seed: int) -> Any:
+        """Start afresh; the first reading (the behaviour's `reading_type`)."""
+
+    def step(self, command: Any) -> Any:
+        """Execute the command for one sample time; the next reading."""
+
+    def score(self) -> dict[str, float]:
+        """Per DOF, how well the last step did (what `evaluate` averages)."""
 
 
-def make_learner(cfg: AppConfig, dof: Dof, core: dict[str, Any] | None = None) -> StreamLearner:
+def make_learner(
+    cfg: AppConfig, behaviour: Behaviour, dof: str, core: dict[str, Any] | None = None
+) -> StreamLearner:
     """The learner of one DOF's stream, seeded as `sonqld learn` seeds it.
 
     `core` overrides fields of the core's `SONQLConfig` that the app config does not carry
     (benchmarks screening core options).
     """
-    key = stream_key(stream_of(cfg, dof), StreamTopic.SAMPLES)
-    sc = cfg.dof(dof).sonql(dof)
+    key = stream_key(StreamId(cfg.robot, cfg.behavior, dof), StreamTopic.SAMPLES)
+    sc = cfg.sonql(behaviour, dof)
     if core:
         sc = SONQLConfig.model_validate(sc.model_dump() | core)
     return StreamLearner(sc, stream_seed(cfg.learner.seed, key), cfg.learner.device)
@@ -46,10 +55,10 @@ def make_learner(cfg: AppConfig, dof: Dof, core: dict[str, Any] | None = None) -
 class LearningRun:
     """Per learnt DOF: the reward of every transition, its 20-sample average, final weights."""
 
-    rewards: dict[Dof, list[float]] = field(default_factory=dict)
-    avg20: dict[Dof, list[float]] = field(default_factory=dict)
-    layers: dict[Dof, Layers] = field(default_factory=dict)
-    db_size: dict[Dof, int] = field(default_factory=dict)
+    rewards: dict[str, list[float]] = field(default_factory=dict)
+    avg20: dict[str, list[float]] = field(default_factory=dict)
+    layers: dict[str, Layers] = field(default_factory=dict)
+    db_size: dict[str, int] = field(default_factory=dict)
 
 
 def record(run: LearningRun, decision: Decision) -> None:
@@ -62,21 +71,19 @@ def record(run: LearningRun, decision: Decision) -> None:
 
 def learn(
     cfg: AppConfig,
-    uris: UrisConfig,
+    plant: Plant,
     seed: int,
     ticks: int,
     sweeps: int,
     core: dict[str, Any] | None = None,
 ) -> LearningRun:
     """`ticks` control ticks of on-line learning on the plant seeded `seed`."""
-    sim = UrisSim(uris)
-    obs = sim.reset(seed)
-    ctl = Controller(cfg)
-    learners = {dof: make_learner(cfg, dof, core) for dof in cfg.learnt()}
-    ttl = cfg.daemon.command_ttl * cfg.sample_time
+    behaviour = cfg.behaviour()
+    reading = plant.reset(seed)
+    ctl = Controller(cfg, behaviour)
+    learners = {dof: make_learner(cfg, behaviour, dof, core) for dof in ctl.learnt}
     run = LearningRun()
     for _ in range(ticks):
-        reading = sensor_reading(obs)
         ctl.accept(reading)
         for dof, sample in ctl.sense(reading).items():
             learner = learners[dof]
@@ -87,40 +94,36 @@ def learn(
             ctl.install_weights(dof, check_weights(w, learner.sonql.config), w.version, w.stamp)
         decision = ctl.act(0.0)
         record(run, decision)
-        sp = decision.command.setpoints
-        obs = sim.step((sp[Dof.X.value], sp[Dof.YAW.value]), ttl)
+        reading = plant.step(decision.command)
     for dof, learner in learners.items():
         run.layers[dof] = check_weights(learner.weights(), learner.sonql.config)
         run.db_size[dof] = learner.db_size
     return run
 
 
-def evaluate(
-    cfg: AppConfig, uris: UrisConfig, seed: int, samples: int, layers: dict[Dof, Layers]
-) -> dict[Dof, float]:
-    """Mean reward per sample of the greedy policy (ε = 0) on the plant seeded `seed`."""
-    sim = UrisSim(uris)
-    obs = sim.reset(seed)
-    ctl = Controller(cfg)
-    for dof, slot in ctl.learnt.items():
-        slot.epsilon = 0.0
+def greedy(cfg: AppConfig, layers: dict[str, Layers]) -> Controller:
+    """The controller acting greedily (ε = 0) on `layers`, one per learnt DOF."""
+    ctl = Controller(cfg, cfg.behaviour())
+    for dof in ctl.learnt:
+        ctl.set_epsilon(dof, 0.0)
         ctl.install_weights(dof, layers[dof], 1, 0.0)
-    totals = dict.fromkeys(Dof, 0.0)
-    ttl = cfg.daemon.command_ttl * cfg.sample_time
+    return ctl
+
+
+def evaluate(
+    cfg: AppConfig, plant: Plant, seed: int, samples: int, layers: dict[str, Layers]
+) -> dict[str, float]:
+    """Mean `plant.score()` per sample of the greedy policy on the plant seeded `seed`."""
+    ctl = greedy(cfg, layers)
+    reading = plant.reset(seed)
+    totals: dict[str, float] = {}
     for _ in range(samples):
-        reading = sensor_reading(obs)
         ctl.accept(reading)
         ctl.sense(reading)
-        sp = ctl.act(0.0).command.setpoints
-        obs = sim.step((sp[Dof.X.value], sp[Dof.YAW.value]), ttl)
-        for dof in Dof:
-            totals[dof] += obs.reward(dof, uris)
-    return {dof: totals[dof] / samples for dof in Dof}
-
-
-def pd_reference(uris: UrisConfig, seed: int, samples: int) -> dict[Dof, float]:
-    """The PD reference on both DOFs, same plant seed (so the same target motion)."""
-    return evaluate_pd(uris, seed, samples)
+        reading = plant.step(ctl.act(0.0).command)
+        for dof, score in plant.score().items():
+            totals[dof] = totals.get(dof, 0.0) + score
+    return {dof: total / samples for dof, total in totals.items()}
 
 
 def mean(values: list[float]) -> float:

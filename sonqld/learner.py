@@ -40,7 +40,6 @@ from typing import Any
 import torch
 import zenoh
 
-from plant_sim.uris.config import Dof
 from schemas import (
     AdminReply,
     AdminRequest,
@@ -48,6 +47,7 @@ from schemas import (
     InvalidKeyError,
     LearningSample,
     StreamId,
+    StreamSpec,
     StreamTopic,
     alive_key,
     decode,
@@ -59,6 +59,7 @@ from schemas import (
 from sonqld import admin, bus
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
+from sonqld.core import SONQLConfig
 from sonqld.learning import StreamLearner, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
@@ -101,6 +102,12 @@ class Learner:
     stop: threading.Event = field(default_factory=threading.Event)
     inbox: deque[tuple[str, str, LearningSample]] = field(default_factory=deque)
     """(key, Zenoh source id, sample) as decoded on Zenoh's thread."""
+    spec_inbox: deque[tuple[str, SONQLConfig]] = field(default_factory=deque)
+    """(samples key, the stream's config) from the daemons' specs, decoded on Zenoh's thread."""
+    specs: dict[str, SONQLConfig] = field(default_factory=dict)
+    """Per samples key, the config its daemon last published."""
+    waiting: dict[str, deque[tuple[str, LearningSample]]] = field(default_factory=dict)
+    """Samples of a stream whose spec has not come yet, (source, sample), oldest first."""
     wake: threading.Event = field(default_factory=threading.Event)
     streams: dict[str, _Stream] = field(default_factory=dict)
     rejections: Rejections = field(default_factory=lambda: Rejections(log))
@@ -134,6 +141,25 @@ class Learner:
             return
         self.wake.set()
 
+    def spec_pattern(self) -> str:
+        return self.pattern().removesuffix(StreamTopic.SAMPLES) + StreamTopic.SPEC
+
+    def on_spec(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: decode a daemon's stream spec and queue it."""
+        key = str(sample.key_expr)
+        try:
+            spec = decode(key, sample.payload.to_bytes(), StreamSpec)
+            config = SONQLConfig.model_validate(spec.sonql)
+        except DecodeError as exc:
+            self.rejections.add(f"{key}:{exc.reason}", exc.detail)
+            return
+        except ValueError as exc:  # pydantic's ValidationError: not settings SONQL can run
+            self.rejections.add(f"{key}:bad_spec", str(exc).splitlines()[0])
+            return
+        samples = key.removesuffix(StreamTopic.SPEC) + StreamTopic.SAMPLES
+        self.spec_inbox.append((samples, config))
+        self.wake.set()
+
     def on_miss(self, miss: zenoh.ext.Miss) -> None:
         """Zenoh's thread: samples its recovery could not get back (backlog overflow)."""
         self.zenoh_misses += miss.nb
@@ -141,30 +167,49 @@ class Learner:
             "zenoh lost %d samples from %s for good (backlog overflow)", miss.nb, miss.source
         )
 
-    def _stream(self, key: str) -> _Stream | None:
-        if key in self.streams:
-            return self.streams[key]
+    def _stream(self, key: str, config: SONQLConfig) -> _Stream | None:
+        """The stream of samples `key`, built for `config` if it is new; None if this
+        learner cannot run it (said and counted)."""
+        old = self.streams.get(key)
+        if old is not None and old.learner.sonql.config == config:
+            return old
         try:
             sid, _ = parse_stream_key(key)
-            dof = Dof(sid.dof)
-        except (InvalidKeyError, ValueError):
+        except InvalidKeyError:
             self.rejections.add(f"{key}:unknown_stream")
             return None
-        if dof not in self.cfg.dofs:
-            self.rejections.add(f"{key}:unknown_dof")
+        why = unsupported(config, self.cfg.learner.device)
+        if why is not None:
+            self.rejections.add(f"{key}:unsupported_spec", why)
             return None
-        c = self.cfg
-        sonql = c.dof(dof).sonql(dof)
+        learner = StreamLearner(
+            config, stream_seed(self.cfg.learner.seed, key), self.cfg.learner.device
+        )
+        if old is not None:
+            log.error("%s: its daemon now learns other settings: starting it afresh", key)
+            self.rejections.add(f"{key}:spec_changed")
+            self.streams[key] = _Stream(sid, learner, old.weights, old.stats)
+            return self.streams[key]
         stream = _Stream(
             sid=sid,
-            learner=StreamLearner(sonql, stream_seed(c.learner.seed, key), c.learner.device),
+            learner=learner,
             weights=bus.latest_publisher(self.session, stream_key(sid, StreamTopic.WEIGHTS)),
             stats=self.session.declare_publisher(stream_key(sid, StreamTopic.LEARNER_STATS)),
         )
         self.streams[key] = stream
         self._declare_alive(sid.robot)
-        log.info("learning %s: %s", key, sonql.model_dump_json())
+        log.info("learning %s: %s", key, config.model_dump_json())
         return stream
+
+    def _take_specs(self) -> None:
+        """Streams for the specs that came; the samples that waited for them, in order."""
+        while self.spec_inbox:
+            key, config = self.spec_inbox.popleft()
+            self.specs[key] = config
+            if self._stream(key, config) is not None:
+                self.inbox.extendleft(
+                    (key, source, sample) for source, sample in reversed(self.waiting.pop(key, ()))
+                )
 
     def _declare_alive(self, robot: str) -> None:
         if robot not in self.tokens:
@@ -196,10 +241,18 @@ class Learner:
 
     def _take_in(self) -> None:
         lock_step = self.cfg.learner.sweeps_per_sample
+        self._take_specs()
         while self.inbox:
             key, source, sample = self.inbox.popleft()
-            s = self._stream(key)
+            s = self.streams.get(key)
             if s is None:
+                if key not in self.specs:  # its spec is on its way (history): wait for it
+                    held = self.waiting.setdefault(key, deque(maxlen=bus.SAMPLE_CACHE))
+                    if len(held) == held.maxlen:
+                        self.rejections.add(f"{key}:no_spec", "its daemon published no spec")
+                    held.append((source, sample))
+                else:
+                    self.rejections.add(f"{key}:unsupported_spec", f"seq {sample.seq}")
                 continue
             why = s.learner.take(sample, source, time.monotonic())
             if why is not None:
@@ -259,11 +312,19 @@ class Learner:
                 "checkpoint %s is damaged (%s): using an older generation", bad.path, bad.reason
             )
         for i, key in enumerate(loaded.payload["streams"]):
-            s = self._stream(key)
-            if s is None:
+            try:
+                config = SONQLConfig.model_validate(loaded.payload[f"s{i}/meta"]["config"])
+            except (KeyError, ValueError) as exc:
                 log.error(
-                    "checkpoint %s: stream %s is not in this config: dropped", loaded.path, key
+                    "checkpoint %s: stream %s has no usable spec (%s): dropped",
+                    loaded.path,
+                    key,
+                    exc,
                 )
+                continue
+            s = self._stream(key, config)
+            if s is None:
+                log.error("checkpoint %s: stream %s cannot run here: dropped", loaded.path, key)
                 continue
             try:
                 s.learner.restore(loaded.payload, f"s{i}/", time.monotonic())
@@ -300,10 +361,8 @@ class Learner:
     # -- admin and reload (main thread) -----------------------------------------------------
 
     def admin_streams(self) -> list[StreamId]:
-        """The streams heard so far and those the config names: what admin queries address."""
-        sids = {s.sid for s in self.streams.values()}
-        sids |= {StreamId(self.cfg.robot, self.cfg.behavior, d.value) for d in self.cfg.learnt()}
-        return sorted(sids, key=tuple)
+        """The streams heard so far: what admin queries address."""
+        return sorted({s.sid for s in self.streams.values()}, key=tuple)
 
     def on_query(self, query: zenoh.Query) -> None:
         """Zenoh's thread: hand the request to the main loop, wait, reply."""
@@ -385,7 +444,7 @@ class Learner:
             notify(ready=True, status=f"reload failed: {exc}")
             return
         self.cfg, applied, ignored = live_update(self.cfg, new)
-        self.last_reload = "; ".join(applied) or "nothing changed live"
+        self.last_reload = "; ".join(map(str, applied)) or "nothing changed live"
         log.info("SIGHUP: %s", self.last_reload)
         if ignored:
             log.warning("SIGHUP: changed but needs a restart: %s", ", ".join(ignored))
@@ -421,6 +480,16 @@ class Learner:
             token.undeclare()
         if self.rejections.counts:
             log.warning("rejected samples: %s", self.rejections.snapshot())
+
+
+def unsupported(config: SONQLConfig, device: str) -> str | None:
+    """Why a stream learning `config` cannot run on `device`, or None."""
+    if config.update == "sequential" and torch.device(device).type != "cpu":
+        return (
+            f"the sequential update runs on the CPU only, this learner's device is {device}: "
+            'give the stream update = "batch" or run it on a CPU learner'
+        )
+    return None
 
 
 def check_device(device: str) -> str | None:
@@ -471,6 +540,7 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
             subscriber_detection=True,
         )
         miss = sub.sample_miss_listener(learner.on_miss)
+        specs = bus.latest_subscriber(session, learner.spec_pattern(), learner.on_spec)
         pattern = learner.pattern()
         queryable = session.declare_queryable(
             pattern.removesuffix(StreamTopic.SAMPLES) + "admin/*"
@@ -491,6 +561,7 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         notify(stopping=True)
         learner.checkpoint()
         queryable.undeclare()
+        specs.undeclare()
         miss.undeclare()
         sub.undeclare()
         learner.close()

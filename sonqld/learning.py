@@ -142,6 +142,7 @@ class StreamLearner:
         out |= {f"{prefix}avg/{i}": a.detach().cpu().numpy() for i, a in enumerate(q.average)}
         out[f"{prefix}updates"] = q.updates
         out[f"{prefix}meta"] = {
+            "config": q.config.model_dump(mode="json"),
             "used": db.used,
             "iterations": q.iterations,
             "rng": q.rng.bit_generator.state,

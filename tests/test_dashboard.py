@@ -38,7 +38,6 @@ import zenoh
 from plant_sim.uris.camera import project
 from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.dynamics import VehicleState
-from plant_sim.uris.task import reward
 from schemas import (
     GroundTruth,
     LearnerStats,
@@ -57,6 +56,7 @@ from schemas import (
     plant_key,
     stream_key,
 )
+from sonqld.behaviours.uris import reward
 from sonqld.dashboard import cli as dashboard_cli
 from sonqld.dashboard.bridge import DropBuffer, LatestBuffer, Outputs, analytics_off_env
 from sonqld.dashboard.config import DashboardConfig, uris_actions

@@ -112,9 +112,8 @@ def test_noise_has_the_configured_spread() -> None:
 
 
 def test_ego_velocity_replaces_what_the_camera_cannot_measure() -> None:
-    from plant_sim.uris.camera import Detection
     from plant_sim.uris.config import Dof, StateConfig
-    from plant_sim.uris.task import state
+    from sonqld.behaviours.uris import Detection, state
 
     lost = Detection(visible=False, position=(1.0, -1.0), velocity=(0.0, 0.0))
     seen = Detection(visible=True, position=(0.1, 0.2), velocity=(0.3, -0.4))

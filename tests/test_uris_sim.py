@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from plant_sim.uris.config import RewardConfig, TargetMotion, UrisConfig
 from plant_sim.uris.sim import UrisSim
 from plant_sim.uris.target import Target
-from plant_sim.uris.task import reward
+from sonqld.behaviours.uris import reward
 
 
 def commands(n: int, seed: int) -> list[tuple[float, float]]:

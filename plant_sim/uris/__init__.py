@@ -6,11 +6,11 @@ learnt DOF, the other under PD) and sonqld/Uris-v0 (both); the env module loads 
 
 import gymnasium as gym
 
-from plant_sim.uris.camera import Camera, Detection, project
+from plant_sim.uris.camera import Camera, project
 from plant_sim.uris.config import Dof, TargetMotion, UrisConfig
 from plant_sim.uris.dynamics import VehicleState
 from plant_sim.uris.sim import Observation, UrisSim
-from plant_sim.uris.task import reward, state
+from sonqld.behaviours.uris import Detection, reward, state
 
 __all__ = [
     "Camera",

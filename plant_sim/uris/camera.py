@@ -7,7 +7,7 @@ Per DOF the vision system reports a normalised image position in [-1, 1]:
        it).
 On both DOFs a positive set-point reduces a positive error.
 Velocities are what a tracker would estimate: the finite difference of consecutive noisy
-positions over the sample time, in normalised units per second (plant_sim.uris.task scales
+positions over the sample time, in normalised units per second (sonqld.behaviours.uris scales
 them into the learnt state). Reports lag the frames by `latency_samples`.
 
 A lost target (behind the camera, outside the field of view, beyond `max_range`) reads as
@@ -26,15 +26,7 @@ import numpy as np
 
 from plant_sim.uris.config import CameraConfig, UrisConfig
 from plant_sim.uris.dynamics import VehicleState
-
-
-@dataclass(frozen=True, slots=True)
-class Detection:
-    """One vision report: (x, yaw) pairs, position in [-1, 1], velocity in units/s."""
-
-    visible: bool
-    position: tuple[float, float]
-    velocity: tuple[float, float]
+from sonqld.behaviours.uris import Detection
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,26 +19,24 @@ import math
 import tomllib
 from enum import StrEnum
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from sonqld.behaviours.uris import (
+    SURGE_LIMIT,
+    YAW_LIMIT,
+    Dof,
+    RewardConfig,
+    StateConfig,
+)
+
+__all__ = ["Dof", "RewardConfig", "StateConfig", "UrisConfig"]
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Dof(StrEnum):
-    """The two learnt degrees of freedom; their order (x, yaw) indexes every per-DOF pair."""
-
-    X = "x"
-    YAW = "yaw"
-
-    @property
-    def axis(self) -> int:
-        return 0 if self is Dof.X else 1
 
 
 class VehicleConfig(_Strict):
@@ -123,10 +121,10 @@ class ControllerConfig(_Strict):
     kp_yaw: float = Field(4.0, ge=0, description="[assumed] tuned here, N·m per rad/s of error.")
     ki_yaw: float = Field(12.0, ge=0, description="[assumed] tuned here, N·m per rad of error.")
     surge_limit: float = Field(
-        0.3, gt=0, description="[assumed] set-points are clipped to ± this (m/s)."
+        SURGE_LIMIT, gt=0, description="[assumed] set-points are clipped to ± this (m/s)."
     )
     yaw_limit: float = Field(
-        0.5, gt=0, description="[assumed] set-points are clipped to ± this (rad/s)."
+        YAW_LIMIT, gt=0, description="[assumed] set-points are clipped to ± this (rad/s)."
     )
 
 
@@ -229,74 +227,6 @@ class StartConfig(_Strict):
     def _ordered(self) -> StartConfig:
         if not 0 < self.distance[0] <= self.distance[1]:
             raise ValueError(f"start.distance must be 0 < low <= high, got {self.distance}")
-        return self
-
-
-class StateConfig(_Strict):
-    """How a DOF's learnt state (image position, image velocity) is normalised to [-1, 1]."""
-
-    velocity_scale_x: float = Field(
-        0.5,
-        gt=0,
-        description="[assumed] X image velocity (1/s) that maps to ±1; full surge ≈ 0.75.",
-    )
-    velocity_scale_yaw: float = Field(
-        1.0,
-        gt=0,
-        description="[assumed] yaw image velocity (1/s) that maps to ±1; full yaw rate ≈ 0.9.",
-    )
-
-    blind_velocity: Literal["zero", "ego"] = Field(
-        "zero",
-        description="[assumed] the image velocity a learner sees when the camera cannot measure"
-        " it (target lost, or its position saturated at the image edge): zero (what the camera"
-        " reports), or ego: the image motion the vehicle's own measured velocity causes, so that"
-        " moving towards a lost target and moving away from it are different states.",
-    )
-    saturation: float = Field(
-        0.97,
-        gt=0,
-        le=1,
-        description="[assumed] |image position| at or beyond which the position is taken as"
-        " clipped (1 minus three times the position noise): its finite difference is noise.",
-    )
-    ego_gain_x: float = Field(
-        1.25,
-        ge=0,
-        description="[physics] X image position change per metre of surge: 1/distance_scale"
-        " (a target ahead gets nearer by the distance the vehicle moves).",
-    )
-    ego_gain_yaw: float = Field(
-        2.31,
-        ge=0,
-        description="[physics] yaw image position change per radian of turn at the image edge:"
-        " d(tan b / tan(fov/2))/db at b = fov/2 = 1/(sin 30° cos 30°).",
-    )
-
-    def velocity_scale(self, dof: Dof) -> float:
-        return self.velocity_scale_x if dof is Dof.X else self.velocity_scale_yaw
-
-    def ego_gain(self, dof: Dof) -> float:
-        return self.ego_gain_x if dof is Dof.X else self.ego_gain_yaw
-
-
-class RewardConfig(_Strict):
-    """The paper's three-level reward on one DOF's image position."""
-
-    good: float = Field(
-        0.2, gt=0, le=1, description="[assumed] |position| ≤ good → +1 (target centred)."
-    )
-    bad: float = Field(
-        0.6,
-        gt=0,
-        le=1,
-        description="[assumed] |position| ≥ bad or target lost → -1; 0 in between.",
-    )
-
-    @model_validator(mode="after")
-    def _ordered(self) -> RewardConfig:
-        if self.good >= self.bad:
-            raise ValueError(f"reward.good ({self.good}) must be below reward.bad ({self.bad})")
         return self
 
 

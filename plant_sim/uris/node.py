@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
 import signal
@@ -55,8 +54,6 @@ from sonqld.sdnotify import notify, watchdog_interval
 
 log = logging.getLogger("plant_sim.uris")
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-
 
 def sensor_reading(obs: Observation) -> SensorReading:
     """The wire form of what the robot senses at one sample."""
@@ -73,6 +70,30 @@ def sensor_reading(obs: Observation) -> SensorReading:
         applied_setpoints={d.value: obs.applied[d.axis] for d in Dof},
         pose=Pose2D(x=v.x, y=v.y, yaw=v.heading),
     )
+
+
+class UrisPlant:
+    """The URIS plant one command at a time, in process (`sonqld.episode.Plant`): what the
+    node does in lock-step over Zenoh, one `step` per command."""
+
+    def __init__(self, cfg: UrisConfig | None = None) -> None:
+        self.cfg = cfg or UrisConfig()
+        self.sim = UrisSim(self.cfg)
+        self.last: Observation | None = None
+
+    def reset(self, seed: int) -> SensorReading:
+        self.last = self.sim.reset(seed)
+        return sensor_reading(self.last)
+
+    def step(self, command: VelocityCommand) -> SensorReading:
+        sp = command.setpoints
+        self.last = self.sim.step((sp[Dof.X.value], sp[Dof.YAW.value]), command.ttl)
+        return sensor_reading(self.last)
+
+    def score(self) -> dict[str, float]:
+        """The task's reward per DOF at the last step (the simulator's own reward config)."""
+        assert self.last is not None, "score before reset"
+        return {d.value: self.last.reward(d, self.cfg) for d in Dof}
 
 
 def ground_truth(obs: Observation, cfg: UrisConfig) -> GroundTruth:
@@ -185,31 +206,6 @@ class PlantRunner:
                 woke = False
         self._wake.clear()
         return woke
-
-
-def zenoh_config(
-    config_file: str | None = None,
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
-) -> zenoh.Config:
-    """A Zenoh json5 file if given, else a loopback peer with multicast scouting off.
-
-    `listen`/`connect` endpoints override the file's. Without a file the node listens on
-    DEFAULT_LISTEN, or, when told only where to connect, on a free loopback port (never on
-    every interface, Zenoh's own default).
-    """
-    if config_file:
-        conf = zenoh.Config.from_file(config_file)
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        listen = listen or ["tcp/127.0.0.1:0" if connect else DEFAULT_LISTEN]
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    return conf
 
 
 async def serve(

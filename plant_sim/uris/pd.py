@@ -15,27 +15,15 @@ from __future__ import annotations
 import argparse
 import statistics
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
-from plant_sim.uris.camera import Detection
 from plant_sim.uris.config import Dof, TargetMotion, UrisConfig
 from plant_sim.uris.sim import UrisSim
-from plant_sim.uris.task import state
+from sonqld.behaviours.uris import DEFAULT_GAINS, Detection, PdGains, pd_setpoint
 
+__all__ = ["DEFAULT_GAINS", "PdController", "PdGains", "evaluate", "hold_still"]
 
-@dataclass(frozen=True, slots=True)
-class PdGains:
-    kp: float
-    """Set-point per unit of image position (m/s or rad/s)."""
-    kd: float
-    """Set-point per unit of normalised image velocity (the learnt state's velocity)."""
-
-
-DEFAULT_GAINS = {Dof.X: PdGains(kp=1.5, kd=0.0), Dof.YAW: PdGains(kp=1.0, kd=0.0)}
-"""`python -m plant_sim.uris.pd --tune` on the default config (seeds 1000-1009, not those the
-figures use)."""
 
 TUNING_SEEDS = range(1000, 1010)
 GAIN_GRID = (
@@ -60,16 +48,8 @@ class PdController:
         self._grids = {dof: cfg.action_grid(dof, n_actions) for dof in Dof} if n_actions else None
 
     def act(self, dof: Dof, det: Detection) -> float:
-        if not det.visible and dof is Dof.X:
-            return 0.0
-        g = self._gains[dof]
-        position, velocity = state(det, dof, self._state_cfg)
-        limit = self._limits[dof]
-        u = max(-limit, min(limit, g.kp * position + g.kd * velocity))
-        if self._grids is None:
-            return u
-        grid = self._grids[dof]
-        return float(grid[int(np.argmin(np.abs(grid - u)))])
+        grid = None if self._grids is None else self._grids[dof]
+        return pd_setpoint(det, dof, self._gains[dof], self._state_cfg, self._limits[dof], grid)
 
     def __call__(self, det: Detection) -> tuple[float, float]:
         return self.act(Dof.X, det), self.act(Dof.YAW, det)
@@ -86,7 +66,7 @@ def hold_still(det: Detection) -> tuple[float, float]:
 
 def evaluate(
     cfg: UrisConfig, seed: int, samples: int = 400, controller: Policy | None = None
-) -> dict[Dof, float]:
+) -> dict[str, float]:
     """Mean per-sample reward of each DOF over `samples` samples (default: PD on both)."""
     ctl = controller or PdController(cfg)
     sim = UrisSim(cfg)
@@ -96,7 +76,7 @@ def evaluate(
         obs = sim.step(ctl(obs.detection))
         for dof in Dof:
             totals[dof] += obs.reward(dof, cfg)
-    return {dof: totals[dof] / samples for dof in Dof}
+    return {dof.value: totals[dof] / samples for dof in Dof}
 
 
 def tune(cfg: UrisConfig, samples: int = 400) -> dict[Dof, PdGains]:

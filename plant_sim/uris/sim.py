@@ -14,11 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant_sim.uris.camera import Camera, Detection
+from plant_sim.uris.camera import Camera
 from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.dynamics import VehicleState, step, wrap_angle
 from plant_sim.uris.target import Target
-from plant_sim.uris.task import reward, state
+from sonqld.behaviours.uris import Detection, reward, state
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,13 +4,14 @@ Importing this package needs numpy only, so the control loop stays free of torch
 (`sonqld.core.sonql.SONQL`) and the torch network forms are imported from their modules.
 """
 
-from sonqld.core.config import SONQLConfig
+from sonqld.core.config import LearningSettings, SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, forward_numpy, init_layers, q_values
 from sonqld.core.policy import epsilon_greedy, greedy
 
 __all__ = [
     "Layers",
+    "LearningSettings",
     "SONQLConfig",
     "SampleDatabase",
     "epsilon_greedy",

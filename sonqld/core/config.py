@@ -14,22 +14,15 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
-class SONQLConfig(BaseModel):
-    """All SONQL hyper-parameters for one behaviour and one degree of freedom."""
+class LearningSettings(BaseModel):
+    """How one stream learns: network, discount, exploration, database and update rule.
+
+    What a behaviour's DOF does not fix: a config file's `[dofs.NAME.learning]` table. With
+    the DOF's spaces (`SONQLConfig`) it is everything a learner needs.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    state_low: tuple[float, ...] = Field(
-        min_length=1, description="lower end of each state variable"
-    )
-    state_high: tuple[float, ...] = Field(
-        min_length=1, description="upper end of each state variable"
-    )
-    action_low: float = Field(description="lowest action (e.g. a velocity set-point)")
-    action_high: float = Field(description="highest action")
-    n_actions: int = Field(ge=2, le=1001, description="discretisation of the action range")
-    reward_low: float = -1.0
-    reward_high: float = 1.0
     hidden: tuple[int, ...] = Field(
         default=(15, 15), min_length=1, max_length=2, description="tanh hidden-layer widths"
     )
@@ -104,6 +97,31 @@ class SONQLConfig(BaseModel):
     )
 
     @model_validator(mode="after")
+    def _settings_are_consistent(self) -> Self:
+        if self.action_gap > 0.0 and self.update != "sequential":
+            raise ValueError("action_gap needs update='sequential' (the batch step has no gap)")
+        if any(width < 1 for width in self.hidden):
+            raise ValueError(f"hidden layer widths must be >= 1, got {list(self.hidden)}")
+        return self
+
+
+class SONQLConfig(LearningSettings):
+    """All SONQL hyper-parameters for one behaviour and one degree of freedom: the spaces
+    (ranges double as scalings to [-1, 1]) and the learning settings."""
+
+    state_low: tuple[float, ...] = Field(
+        min_length=1, description="lower end of each state variable"
+    )
+    state_high: tuple[float, ...] = Field(
+        min_length=1, description="upper end of each state variable"
+    )
+    action_low: float = Field(description="lowest action (e.g. a velocity set-point)")
+    action_high: float = Field(description="highest action")
+    n_actions: int = Field(ge=2, le=1001, description="discretisation of the action range")
+    reward_low: float = -1.0
+    reward_high: float = 1.0
+
+    @model_validator(mode="after")
     def _ranges_are_consistent(self) -> Self:
         if len(self.state_low) != len(self.state_high):
             raise ValueError(
@@ -123,10 +141,6 @@ class SONQLConfig(BaseModel):
             raise ValueError(
                 f"reward_low {self.reward_low} must be below reward_high {self.reward_high}"
             )
-        if self.action_gap > 0.0 and self.update != "sequential":
-            raise ValueError("action_gap needs update='sequential' (the batch step has no gap)")
-        if any(width < 1 for width in self.hidden):
-            raise ValueError(f"hidden layer widths must be >= 1, got {list(self.hidden)}")
         return self
 
     @property

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from pydantic import ValidationError
 
-    from plant_sim.uris.node import zenoh_config
+    from sonqld.bus import zenoh_config
     from sonqld.dashboard.bridge import Outputs, analytics_off_env
     from sonqld.dashboard.bridge import run as bridge
     from sonqld.dashboard.config import DashboardConfig
