@@ -1,4 +1,5 @@
-"""`plant-sim`: run a plant simulator as a Zenoh node (`plant-sim uris --robot NAME ...`)."""
+"""`plant-sim`: run a plant simulator as a Zenoh node (`plant-sim uris --robot NAME ...`,
+`plant-sim mountain-car`)."""
 
 from __future__ import annotations
 
@@ -20,17 +21,7 @@ def _uris_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     p.add_argument("--robot", required=True, help="robot name, one key chunk of [a-z0-9_-]")
     p.add_argument("--config", help="UrisConfig as .json or .toml (default: built-in values)")
-    p.add_argument("--zenoh-config", help="Zenoh json5 config file (default: loopback peer)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="repeatable")
-    clock = p.add_mutually_exclusive_group()
-    clock.add_argument(
-        "--time-scale", type=float, default=1.0, metavar="K", help="K× the wall clock (default 1)"
-    )
-    clock.add_argument(
-        "--lock-step", action="store_true", help="advance one sample per received command"
-    )
-    p.add_argument("--seed", type=int, help="seed for target path, start pose and noise")
+    _network_and_clock(p)
     p.add_argument(
         "--realtime-priority",
         type=int,
@@ -44,7 +35,6 @@ def _uris_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         metavar="S",
         help="scaled time: spin the last S wall s before each sample (precise readings)",
     )
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ... (default INFO)")
 
 
 def _run_uris(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -81,14 +71,70 @@ def _run_uris(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+def _mountain_car_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "mountain-car",
+        help="the paper's mountain car, a plant of the external behaviour",
+        description="Publish sonql/ROBOT/BEHAVIOR/observation each step, obey "
+        "sonql/ROBOT/BEHAVIOR/action, hold the token sonql/ROBOT/alive/plant "
+        "(deploy/config/mountain-car.toml is the daemon's side). Default network: a Zenoh peer "
+        "on loopback, multicast scouting off, listening on tcp/127.0.0.1:7447.",
+    )
+    p.add_argument("--robot", default="car1", help="robot name (default car1)")
+    p.add_argument("--behavior", default="mountain_car", help="behaviour name (mountain_car)")
+    _network_and_clock(p)
+
+
+def _network_and_clock(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-config", help="Zenoh json5 config file (default: loopback peer)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="repeatable")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument(
+        "--time-scale", type=float, default=1.0, metavar="K", help="K× the wall clock (default 1)"
+    )
+    clock.add_argument(
+        "--lock-step", action="store_true", help="advance one sample per received command"
+    )
+    p.add_argument("--seed", type=int, help="seed of the plant's randomness")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ... (default INFO)")
+
+
+def _run_mountain_car(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import zenoh
+
+    from plant_sim.mountain_car_node import serve
+    from schemas import InvalidKeyError, validate_name
+    from sonqld.bus import zenoh_config
+
+    try:
+        validate_name(args.robot, "robot")
+        validate_name(args.behavior, "behavior")
+    except InvalidKeyError as exc:
+        parser.error(str(exc))
+    if args.time_scale <= 0:
+        parser.error("--time-scale must be positive")
+    try:
+        conf = zenoh_config(args.zenoh_config, args.listen, args.connect)
+        clock = None if args.lock_step else args.time_scale
+        asyncio.run(serve(args.robot, args.behavior, conf, time_scale=clock, seed=args.seed))
+    except zenoh.ZError as exc:
+        logging.getLogger("plant_sim").error("zenoh: %s", exc)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="plant-sim", description=__doc__)
     sub = parser.add_subparsers(dest="plant", required=True, metavar="PLANT")
     _uris_parser(sub)
+    _mountain_car_parser(sub)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
+    if args.plant == "mountain-car":
+        return _run_mountain_car(args, parser)
     return _run_uris(args, parser)
 
 

@@ -63,7 +63,10 @@ def _log_level(p: argparse.ArgumentParser) -> None:
 
 
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dof", choices=["yaw", "x", "both"], default="yaw", help="what to learn")
+    p.add_argument(
+        "--plant", choices=["uris", "mountain-car"], default="uris", help="the simulated plant"
+    )
+    p.add_argument("--dof", choices=["yaw", "x", "both"], default="yaw", help="URIS: what to learn")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--time-scale", type=float, default=5.0, metavar="K", help="default 5")
     clock.add_argument(
@@ -74,8 +77,13 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
         "sweeps per sample and the daemon acts on the weights trained on its sample",
     )
     p.add_argument("--sim-minutes", type=float, default=2.0, help="simulated minutes (2)")
+    p.add_argument("--ticks", type=positive_int, help="stop after this many ticks instead")
     p.add_argument("--seed", type=int, default=0, help="plant, daemon and learner seed")
-    p.add_argument("--config", type=Path, help="AppConfig (default deploy/config/uris-DOF.toml)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        help="AppConfig (default deploy/config/uris-DOF.toml or mountain-car.toml)",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="do not record the dashboard")
     p.add_argument("--out", type=Path, required=True, help="directory for summary.json and logs")
 

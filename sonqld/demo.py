@@ -1,5 +1,8 @@
 """`sonqld demo`: plant, learner and daemon as separate processes over Zenoh on loopback.
 
+Two plants: URIS target following (`--plant uris`, the default, with the dashboard) and the
+paper's mountain car (`--plant mountain-car`, through the external behaviour).
+
 The demo's own session is the hub: it listens on a free loopback port and every process
 connects to it (gossip scouting then links them directly). It starts the learner and the
 daemon, waits for their liveliness tokens, starts the plant (so simulated time starts when the
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -25,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from plant_sim.uris.config import UrisConfig
@@ -43,9 +48,11 @@ from schemas import (
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, ConfigError, ZenohConfig, load
 from sonqld.control import check_weights
-from sonqld.core import Layers
+from sonqld.core import Layers, SONQLConfig
 
 EVAL_SAMPLES = 400
+EVAL_EPISODES = 10_000
+"""Fresh random starts the mountain car's greedy policy is scored on."""
 STOP_WAIT_S = 10.0
 
 
@@ -54,11 +61,15 @@ class Progress:
     """What the demo hears: per DOF the reward curve, and the latest stats and weights."""
 
     curve: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    executed: dict[str, list[float]] = field(default_factory=dict)
+    """Per DOF, the action executed at each tick that had a reward (the curve's ticks)."""
     version: dict[str, int] = field(default_factory=dict)
     stats: dict[str, LearnerStats] = field(default_factory=dict)
     weights: dict[str, Weights] = field(default_factory=dict)
     modes: dict[str, str] = field(default_factory=dict)
     sim_time: float = 0.0
+    ticks: int = 0
+    """The highest tick any telemetry reported, plus one."""
     alive: set[str] = field(default_factory=set)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -72,9 +83,13 @@ class Progress:
         with self.lock:
             if t.avg_reward_20 is not None:
                 self.curve.setdefault(dof, []).append((t.stamp, t.avg_reward_20))
+                self.executed.setdefault(dof, []).append(
+                    math.nan if t.executed_action is None else t.executed_action
+                )
             self.version[dof] = t.weights_version
             self.modes[dof] = t.mode
             self.sim_time = max(self.sim_time, t.stamp)
+            self.ticks = max(self.ticks, t.tick + 1)
 
     def on_stats(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -120,7 +135,8 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     as the tick period does, so the weights lag the samples by the share of a tick they would
     on the robot (at 5×, 0.1 s unscaled would be 1.7 ticks instead of a third of one).
     """
-    path = args.config or CONFIG_DIR / f"uris-{args.dof}.toml"
+    default = "mountain-car" if args.plant == "mountain-car" else f"uris-{args.dof}"
+    path = args.config or CONFIG_DIR / f"{default}.toml"
     lock_step = args.lock_step is not None
     learner: dict[str, object] = {"seed": args.seed}
     if lock_step:  # the daemon waits for every sample's weights; else the config's own mode
@@ -182,7 +198,7 @@ def run_demo(args: argparse.Namespace) -> int:
     config_file = out / "config.json"
     config_file.write_text(cfg.model_dump_json(indent=2))
     progress = Progress()
-    sim_end = args.sim_minutes * 60.0
+    sim_end = args.ticks * cfg.sample_time if args.ticks else args.sim_minutes * 60.0
     sonqld = [sys.executable, "-m", "sonqld.cli"]
     hub = zenoh.Config()
     hub.insert_json5("mode", '"peer"')
@@ -207,7 +223,7 @@ def run_demo(args: argparse.Namespace) -> int:
             ),
         ]
         stack.callback(lambda: [s.undeclare() for s in subs])
-        if not args.no_dashboard and has_dashboard():
+        if not args.no_dashboard and args.plant == "uris" and has_dashboard():
             record = ["--save", str(out / "dashboard.rrd")]
             _spawn(
                 stack,
@@ -223,27 +239,13 @@ def run_demo(args: argparse.Namespace) -> int:
             out / "daemon.log",
         )
         _wait(lambda: {"learner", "daemon"} <= progress.alive, 60.0, "learner and daemon")
-        plant_sim = [sys.executable, "-m", "plant_sim.cli", "uris"]
-        clock = (
-            ["--lock-step"]
-            if args.lock_step is not None
-            else ["--time-scale", str(args.time_scale)]
-        )
-        rt = cfg.daemon.realtime
-        if args.lock_step is None and rt.policy != "other":
-            # The camera's frame clock: readings on time, as the robot's hardware sends them.
-            clock += ["--realtime-priority", str(rt.priority), "--spin", str(rt.spin)]
-        plant = _spawn(
-            stack,
-            [*plant_sim, "--robot", robot, "--connect", endpoint, "--seed", str(args.seed), *clock],
-            out / "plant.log",
-        )
+        plant = _spawn(stack, plant_argv(args, cfg, endpoint), out / "plant.log")
         started = time.monotonic()
         wall_limit = (
             120.0 + (sim_end if args.lock_step is not None else sim_end / args.time_scale) * 3
         )
         last_line = 0.0
-        while progress.sim_time < sim_end:
+        while progress.ticks < args.ticks if args.ticks else progress.sim_time < sim_end:
             for p, name in ((learner, "learner"), (daemon, "daemon"), (plant, "plant")):
                 if p.poll() is not None:
                     print(f"\n{name} exited ({p.returncode}): {out}/{name}.log", file=sys.stderr)
@@ -262,10 +264,16 @@ def run_demo(args: argparse.Namespace) -> int:
     summary = summarise(cfg, args, progress, out / "metrics.json", wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     for dof, r in summary["evaluation"].items():  # type: ignore[attr-defined]
-        print(
-            f"{dof}: greedy {r['greedy']:+.3f} per sample, PD {r['pd']:+.3f} "
-            f"({100 * r['ratio']:.0f} % of PD)"
-        )
+        if "ratio" in r:
+            print(
+                f"{dof}: greedy {r['greedy']:+.3f} per sample, PD {r['pd']:+.3f} "
+                f"({100 * r['ratio']:.0f} % of PD)"
+            )
+        else:
+            print(
+                f"{dof}: greedy mean episode length {r['mean_episode_length']:.2f} "
+                f"± {r['standard_error']:.2f} over {r['episodes']:.0f} fresh starts"
+            )
     print(f"summary: {out / 'summary.json'}")
     return 0
 
@@ -273,7 +281,7 @@ def run_demo(args: argparse.Namespace) -> int:
 def summarise(
     cfg: AppConfig, args: argparse.Namespace, progress: Progress, metrics: Path, wall: float
 ) -> dict[str, object]:
-    """The reward curves, greedy and PD evaluation on the same target motion, real-time data."""
+    """The reward curves, the greedy policy's evaluation, real-time data."""
     behaviour = cfg.behaviour()
     learnt = cfg.learnt(behaviour)
     layers: dict[str, Layers] = {}
@@ -281,23 +289,31 @@ def summarise(
         w = progress.weights.get(dof)
         if w is not None:
             layers[dof] = check_weights(w, cfg.sonql(behaviour, dof))
-    pd = evaluate_pd(UrisConfig(), args.seed, EVAL_SAMPLES)
-    evaluation = {}
-    if len(layers) == len(learnt):
+    evaluation: dict[str, dict[str, float]] = {}
+    if len(layers) == len(learnt) and args.plant == "mountain-car":
+        evaluation = evaluate_mountain_car(cfg.sonql(behaviour, learnt[0]), layers, args.seed)
+    elif len(layers) == len(learnt):
+        pd = evaluate_pd(UrisConfig(), args.seed, EVAL_SAMPLES)
         greedy = episode.evaluate(cfg, UrisPlant(), args.seed, EVAL_SAMPLES, layers)
         evaluation = {
             d: {"greedy": greedy[d], "pd": pd[d], "ratio": greedy[d] / pd[d]} for d in learnt
         }
     rt = json.loads(metrics.read_text())["summary"] if metrics.exists() else {}
     return {
-        "dof": args.dof,
+        "plant": args.plant,
+        "dof": args.dof if args.plant == "uris" else learnt[0],
         "seed": args.seed,
         "clock": "lock-step" if args.lock_step is not None else f"time scale {args.time_scale:g}",
         "sweeps_per_sample": args.lock_step,
         "sim_seconds": progress.sim_time,
+        "ticks": progress.ticks,
         "wall_seconds": wall,
         "reward_curve": {
-            dof: {"stamp": [s for s, _ in c], "avg20": [a for _, a in c]}
+            dof: {
+                "stamp": [s for s, _ in c],
+                "avg20": [a for _, a in c],
+                "executed": progress.executed[dof],
+            }
             for dof, c in progress.curve.items()
         },
         "evaluation": evaluation,
@@ -305,6 +321,41 @@ def summarise(
         "learner": {dof: s.model_dump() for dof, s in progress.stats.items()},
         "weights_version": {dof: w.version for dof, w in progress.weights.items()},
         "realtime": rt,
+    }
+
+
+def plant_argv(args: argparse.Namespace, cfg: AppConfig, endpoint: str) -> list[str]:
+    """The plant's command line: the demo's plant, clock and seed, connected to the hub."""
+    argv = [sys.executable, "-m", "plant_sim.cli", args.plant, "--robot", cfg.robot]
+    if args.plant == "mountain-car":
+        argv += ["--behavior", cfg.behavior]
+    argv += ["--connect", endpoint, "--seed", str(args.seed)]
+    if args.lock_step is not None:
+        return [*argv, "--lock-step"]
+    argv += ["--time-scale", str(args.time_scale)]
+    rt = cfg.daemon.realtime
+    if args.plant == "uris" and rt.policy != "other":
+        # The camera's frame clock: readings on time, as the robot's hardware sends them.
+        argv += ["--realtime-priority", str(rt.priority), "--spin", str(rt.spin)]
+    return argv
+
+
+def evaluate_mountain_car(
+    config: SONQLConfig, layers: dict[str, Layers], seed: int
+) -> dict[str, dict[str, float]]:
+    """The greedy policy's mean episode length over EVAL_EPISODES fresh random starts."""
+    from plant_sim import mountain_car as mc
+    from sonqld.bench.evaluation import greedy_lengths
+
+    ((dof, net),) = layers.items()
+    p, v = mc.random_starts(np.random.default_rng([seed, 2]), EVAL_EPISODES)
+    lengths = greedy_lengths([(w[None], b[None]) for w, b in net], config, p[None], v[None])[0]
+    return {
+        dof: {
+            "mean_episode_length": float(lengths.mean()),
+            "standard_error": float(lengths.std(ddof=1) / math.sqrt(lengths.size)),
+            "episodes": float(lengths.size),
+        }
     }
 
 
