@@ -1,26 +1,23 @@
 """`sonqld run`: the asyncio control daemon, a thin Zenoh adapter around `control.Controller`.
 
-In real and scaled time the daemon ticks once per period on its own clock: reading k is
-expected at t0 + k · period (period = sample_time / time_scale), the phase t0 following the
-plant's readings. The loop sleeps (`loop.call_at`) until `spin` before the expected arrival,
-so Zenoh's callbacks are served meanwhile, then blocks on an event (the GIL released, so
-Zenoh's thread can decode) until the reading is there, at most `wait` past its expected
-arrival: the tick starts within tens of µs of the reading at SCHED_FIFO, on time even when
-the plant's frame is late. A reading is decoded on Zenoh's thread into a latest-value slot
-(no hand-over per reading); the tick senses the newest one, publishes the learning samples,
-acts and publishes the command, then the telemetry. A tick with no new reading does nothing;
-two sample times without one is stale.
-In lock-step the readings drive the ticks (one per reading), and each tick waits between its
-halves for the weights trained on its sample, with a time-out (tests, benchmarks). Nothing
-on the real-time path waits on the learner, the disk or the dashboard: weights are decoded
-and checked on Zenoh's thread and swapped in by the loop between ticks. From the first
-reading on, two sample times without a valid reading give a zero-velocity command and
+Three parts, each doing one thing:
+- `Daemon`: the Zenoh wiring (the behaviour's reading and command keys, per learnt DOF the
+  spec, samples, weights and telemetry, liveliness, admin queries, SIGHUP) and the tick's two
+  halves: `sense` (phases 1-2: the reading's state, reward and samples) and `act` (phase 4:
+  the command, then the telemetry, off the latency path).
+- `ClockedDriver` (real and scaled time): one tick per period on the daemon's own clock
+  (`sonqld.clock.TickClock`, pure), the command before the samples.
+- `LockStepDriver` (tests, benchmarks): one tick per reading, waiting between the halves for
+  the weights trained on its samples, with a time-out.
+Nothing on the real-time path waits on the learner, the disk or the dashboard: weights are
+decoded and checked on Zenoh's thread and swapped in by the loop between ticks. From the first
+reading on, `stale_after` sample times without a valid reading give zero set-points and
 `stale_sensor` telemetry (on the clock's ticks when clocked, on a timer in lock-step).
 
 Admin queries (`.../admin/status`, `.../admin/epsilon`) are answered from the loop's thread;
-SIGHUP re-reads the config file and takes over ε and the reward regions (appconfig.LIVE_FIELDS).
-Bad input on any subscribed key is counted per key and reason (sonqld.rejections) and shows
-in every telemetry message.
+SIGHUP re-reads the config file and takes over ε and the behaviour's live settings
+(appconfig.LIVE_FIELDS, `Behaviour.live_settings`). Bad input on any subscribed key is counted
+per key and reason (sonqld.rejections) and shows in every telemetry message.
 
 The process asks for SCHED_FIFO before Zenoh starts its threads, so they inherit it; where the
 OS refuses, it says so and runs at normal priority.
@@ -51,6 +48,7 @@ import zenoh
 from schemas import (
     AdminReply,
     DecodeError,
+    LearningSample,
     StreamId,
     StreamSpec,
     StreamTopic,
@@ -63,6 +61,7 @@ from schemas import (
 )
 from sonqld import admin, bus
 from sonqld.appconfig import AppConfig, RealtimeConfig, live_update
+from sonqld.clock import TickClock
 from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, WeightsRejected, check_weights
 from sonqld.core import Layers
@@ -188,7 +187,8 @@ class Metrics:
 
 
 class Daemon:
-    """The loop-side state: a Controller, its publishers and the tick in progress."""
+    """The tick and the Zenoh wiring: a Controller, its publishers and subscribers, admin and
+    SIGHUP. A driver (`ClockedDriver`, `LockStepDriver`) decides when a tick runs."""
 
     def __init__(
         self,
@@ -207,6 +207,15 @@ class Daemon:
         """Re-reads the config file (SIGHUP); None when there is no file."""
         self.last_reload = ""
         self.stopped = asyncio.Event()
+        self.sample_period = cfg.sample_time / cfg.daemon.time_scale
+        """Wall s between readings."""
+        self.stale_since: float | None = None
+        self.last_valid = 0.0
+        """Arrival of the last reading a tick used."""
+        self.published: dict[str, float] = {}
+        """Per DOF: when the weights swapped in since the last tick were published."""
+        self._watchdog_ping = watchdog_interval()
+        self._last_ping = 0.0
         robot = cfg.robot
         self.streams = {d: StreamId(robot, cfg.behavior, d) for d in self.ctl.learnt}
         self._cmd = session.declare_publisher(behaviour.command_key)
@@ -224,36 +233,9 @@ class Daemon:
             d: session.declare_publisher(stream_key(s, StreamTopic.TELEMETRY))
             for d, s in self.streams.items()
         }
-        self._pending: _PendingTick | None = None
-        self._pending_timer: asyncio.TimerHandle | None = None
-        self._watchdog: asyncio.TimerHandle | None = None
-        self._published: dict[str, float] = {}
-        """Per DOF: when the weights swapped in since the last tick were published."""
-        self._stale_since: float | None = None
-        self._sample_period = cfg.sample_time / cfg.daemon.time_scale
-        self._clocked = not cfg.daemon.lock_step
-        """Ticks on the daemon's own clock (real/scaled time), not on each reading."""
-        self._latest: tuple[Any, float, str] | None = None
-        """Newest decoded reading (reading, arrival, source): written by Zenoh's thread."""
-        self._used: tuple[Any, float, str] | None = None
-        self._arrived = threading.Event()
-        """Set by Zenoh's thread after each new reading: ends the tick's wait for it."""
-        self._waiting = False
-        """A tick is waiting for its reading (read by Zenoh's thread)."""
-        rt = cfg.daemon.realtime
-        self._wait = min(rt.wait, max(self._sample_period / 2 - rt.spin, 0.0))
-        """Wall s past the expected arrival a tick waits: the loop stays free half a period."""
-        self._t0: float | None = None
-        self._k = 0
-        self.phase_jumps = 0
-        """Readings outside their tick's wait: each moved the clock by a quarter of its error."""
-        self._tick_timer: asyncio.TimerHandle | None = None
-        self._last_valid = 0.0
-        """Arrival of the last reading a tick used (the clock's stale test)."""
-        self.missed_deadlines = 0
-        """Deadlines skipped because a tick ran past the next one."""
-        self._watchdog_ping = watchdog_interval()
-        self._last_ping = 0.0
+        self.driver: ClockedDriver | LockStepDriver = (
+            LockStepDriver(self) if cfg.daemon.lock_step else ClockedDriver(self)
+        )
         self._declared: list[Any] = []
         """Zenoh entities to undeclare on close."""
         readings = behaviour.reading_key
@@ -288,15 +270,7 @@ class Daemon:
             except DecodeError as exc:
                 self._threadsafe(self._reject, f"{topic}:{exc.reason}")
                 return
-            if self._clocked:
-                self._latest = (reading, arrival, source)  # one reference swap: atomic
-                self._arrived.set()
-                if self._t0 is None:
-                    self._threadsafe(self._start_clock, arrival)
-                elif not self._waiting:  # outside its tick's wait: tick on it as soon as possible
-                    self._threadsafe(self._late_tick)
-                return
-            self._threadsafe(self.on_reading, reading, arrival, source)
+            self.driver.arrived(reading, arrival, source)
 
         return callback
 
@@ -382,7 +356,7 @@ class Daemon:
             "epsilon": slot.epsilon,
             "weights_version": slot.version,
             "learner_alive": self.ctl.learner_alive,
-            "stale": self._stale_since is not None,
+            "stale": self.stale_since is not None,
             "samples_published": slot.seq,
             "rejections": self.rejections.summary(),
             "last_reload": self.last_reload,
@@ -414,61 +388,53 @@ class Daemon:
     ) -> None:
         if not self.ctl.install_weights(dof, layers, version, stamp):
             return
-        self._published.setdefault(dof, published)
-        pending = self._pending
-        if pending is not None and self.ctl.weights_cover(pending.stamp, pending.dofs):
-            self._finish()
+        self.published.setdefault(dof, published)
+        self.driver.weights_installed()
 
-    def on_reading(self, reading: Any, arrival: float, source: str = "") -> None:
-        if self._stale_since is not None:
+    # -- the tick, in two halves (the driver runs them) -------------------------------------
+
+    def sense(self, reading: Any, arrival: float) -> dict[str, LearningSample] | None:
+        """Phases 1-2 on a new, valid reading: its samples; None if it is not one."""
+        if self.stale_since is not None:
             self.ctl.plant_restarted()  # the plant was gone: a restarted one counts from 0 again
         elif reading.seq < self.ctl.last_seq:
             self._reject(f"{self.ctl.reading_topic}:replayed")
-            return
-        if self._pending is not None or not self.ctl.accept(reading):
-            return
-        start = time.monotonic()
-        self._last_valid = arrival
-        if self._stale_since is not None:
-            log.info("sensor readings back after %.2f s", start - self._stale_since)
-            self._stale_since = None
-        samples = self.ctl.sense(reading)
-        if self._clocked:  # command first: the samples are not on the latency path
-            self._pending = _PendingTick(arrival, reading.stamp, frozenset(samples))
-            self._finish()
-            for dof, s in samples.items():
-                self._samples[dof].put(encode(s))
-            return
-        for dof, s in samples.items():
-            self._samples[dof].put(encode(s))
-        self.metrics.tick(start, start - arrival)
-        pending = self._pending = _PendingTick(arrival, reading.stamp, frozenset(samples))
-        if self.cfg.daemon.lock_step and not self.ctl.weights_cover(pending.stamp, pending.dofs):
-            self._disarm_watchdog()
-            self._pending_timer = self.loop.call_later(
-                self.cfg.daemon.lock_step_timeout, self._finish
-            )
-            return
-        self._finish()
+            return None
+        if not self.ctl.accept(reading):
+            return None
+        self.last_valid = arrival
+        if self.stale_since is not None:
+            log.info("readings back after %.2f s", time.monotonic() - self.stale_since)
+            self.stale_since = None
+        return self.ctl.sense(reading)
 
-    def _finish(self) -> None:
-        """Second half of a tick: act, command, then telemetry (off the critical path)."""
-        assert self._pending is not None
-        arrival = self._pending.arrival
-        self._pending = None
-        if self._pending_timer is not None:
-            self._pending_timer.cancel()
-            self._pending_timer = None
+    def publish(self, samples: dict[str, LearningSample]) -> None:
+        for dof, sample in samples.items():
+            self._samples[dof].put(encode(sample))
+
+    def act(self, arrival: float) -> None:
+        """Phase 4: act and command, then the telemetry (off the critical path)."""
         decision = self.ctl.act(time.monotonic() - arrival)
         self._send(decision)
         now = time.monotonic()
         self.metrics.latency.append(now - arrival)
-        for published in self._published.values():
+        for published in self.published.values():
             self.metrics.weights_delay.append(now - published)
-        self._published.clear()
+        self.published.clear()
         self._publish_telemetry(decision)
-        if not self._clocked:
-            self._arm_watchdog(self.cfg.daemon.stale_after * self._sample_period)
+
+    def stale(self, lateness: float) -> None:
+        """No valid reading for `stale_after` sample times: stop the robot, say why."""
+        waited = self.cfg.daemon.stale_after * self.cfg.sample_time
+        reason = f"no valid sensor reading for {waited:.2f} s (sim): zero set-points, no samples"
+        if self.stale_since is None:
+            self.stale_since = time.monotonic()
+            log.warning("%s", reason)
+        last = self.ctl.reading
+        decision = self.ctl.stale(last.stamp if last else 0.0, lateness, reason)
+        self._send(decision)
+        self._publish_telemetry(decision)
+        self.metrics.stale_ticks += 1
 
     def _send(self, decision: Decision) -> None:
         self._cmd.put(encode(decision.command))
@@ -481,24 +447,62 @@ class Daemon:
             notify(watchdog=True)
             self._last_ping = now
 
-    # -- the clock (real and scaled time) ------------------------------------------------
+    def close(self) -> None:
+        self.driver.close()
+        publishers = [self._cmd, *self._specs.values(), *self._samples.values()]
+        for d in [*self._declared, *publishers, *self._telemetry.values()]:
+            d.undeclare()
 
-    def _start_clock(self, arrival: float) -> None:
-        """First reading: it is reading 0, the next ones are expected a period apart."""
-        if self._t0 is not None:
+
+class ClockedDriver:
+    """Real and scaled time: one tick per period on the daemon's clock (`sonqld.clock`).
+
+    The loop sleeps (`loop.call_at`) until `spin` before the expected arrival, so Zenoh's
+    callbacks are served meanwhile, then blocks on an event (the GIL released, so Zenoh's
+    thread can decode) until the reading is there, at most `wait` past its expected arrival.
+    A reading is decoded on Zenoh's thread into a latest-value slot (no hand-over per
+    reading); the tick senses the newest one, acts and commands, then publishes the samples
+    and the telemetry. A tick with no new reading does nothing; `stale_after` sample times
+    without one is stale. A reading outside any tick's wait gets a tick of its own at once.
+    """
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.d = daemon
+        rt = daemon.cfg.daemon.realtime
+        self.clock = TickClock(daemon.sample_period, rt.spin, rt.wait)
+        self._latest: tuple[Any, float, str] | None = None
+        """Newest decoded reading (reading, arrival, source): written by Zenoh's thread."""
+        self._used: tuple[Any, float, str] | None = None
+        self._arrived = threading.Event()
+        """Set by Zenoh's thread after each new reading: ends the tick's wait for it."""
+        self._waiting = False
+        """A tick is waiting for its reading (read by Zenoh's thread)."""
+        self._timer: asyncio.TimerHandle | None = None
+
+    def arrived(self, reading: Any, arrival: float, source: str) -> None:
+        """Zenoh's thread: the newest reading."""
+        self._latest = (reading, arrival, source)  # one reference swap: atomic
+        self._arrived.set()
+        if not self.clock.started:
+            self.d._threadsafe(self._start, arrival)
+        elif not self._waiting:  # outside its tick's wait: tick on it as soon as possible
+            self.d._threadsafe(self._late_tick)
+
+    def weights_installed(self) -> None:
+        """Clocked ticks never wait for weights."""
+
+    def _start(self, arrival: float) -> None:
+        if self.clock.started:
             return
-        self._t0 = arrival
-        self._last_valid = arrival
-        self._k = 0
-        self._schedule(self._t0)
+        self.d.last_valid = arrival
+        self._schedule(self.clock.start(arrival))
 
     def _schedule(self, expected: float) -> None:
-        wake = expected - self.cfg.daemon.realtime.spin
-        self._tick_timer = self.loop.call_at(wake, self._clock_tick, expected)
+        self._timer = self.d.loop.call_at(self.clock.wake(expected), self._tick, expected)
 
-    def _clock_tick(self, expected: float) -> None:
+    def _tick(self, expected: float) -> None:
         """Wait for the reading expected now, tick on the newest one, schedule the next tick."""
-        limit = expected + self._wait
+        limit = self.clock.limit(expected)
         self._waiting = True
         while (latest := self._latest) is None or latest is self._used:
             remaining = limit - time.monotonic()
@@ -509,23 +513,14 @@ class Daemon:
         self._waiting = False
         latest = self._latest  # one that came as the wait ended got no late tick: use it now
         start = time.monotonic()
-        assert self._t0 is not None
-        period = self._sample_period
         if latest is not None and latest is not self._used:
-            self._tick_on(latest, start, expected - self.cfg.daemon.realtime.spin)
+            self._tick_on(latest, start, self.clock.wake(expected))
         else:
-            self.metrics.tick(start, start - limit)
-        if start - self._last_valid >= self.cfg.daemon.stale_after * period:
-            self._on_stale(expected, rearm=False)
-        self._k += 1
-        nxt = self._t0 + self._k * period
-        now = time.monotonic()
-        if nxt + self._wait <= now:  # the tick overran whole periods: skip them, never burst
-            skipped = int((now - nxt - self._wait) // period) + 1
-            self.missed_deadlines += skipped
-            self._k += skipped
-            nxt = self._t0 + self._k * period
-        self._schedule(nxt)
+            self.d.metrics.tick(start, start - limit)
+        period = self.clock.period
+        if start - self.d.last_valid >= self.d.cfg.daemon.stale_after * period:
+            self.d.stale(time.monotonic() - expected)
+        self._schedule(self.clock.advance(time.monotonic()))
 
     def _late_tick(self) -> None:
         """A reading that came while no tick waited (late, or early): use it now."""
@@ -534,62 +529,88 @@ class Daemon:
             self._tick_on(latest, time.monotonic(), -math.inf)
 
     def _tick_on(self, latest: tuple[Any, float, str], start: float, waited_from: float) -> None:
-        """Tick on `latest`; lateness from its arrival, or from when the wait began if later."""
+        """Tick on `latest`; lateness from its arrival, or from when the wait began if later.
+        The command goes first: the samples are not on the latency path."""
         self._used = latest
-        self.metrics.tick(start, start - max(latest[1], waited_from))
-        self._follow_phase(latest[1])
-        self.on_reading(*latest)
+        reading, arrival, _ = latest
+        self.d.metrics.tick(start, start - max(arrival, waited_from))
+        self.clock.follow(arrival)
+        samples = self.d.sense(reading, arrival)
+        if samples is None:
+            return
+        self.d.act(arrival)
+        self.d.publish(samples)
 
-    def _follow_phase(self, arrival: float) -> None:
-        """Keep the expected arrivals on the readings' actual ones.
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
 
-        Plant and daemon count the same period, so only the phase is unknown, and it drifts
-        only between machines or with the plant's jitter. The clock follows each arrival's
-        distance to the nearest expected one with gain 1/16 (one jittery frame moves it
-        little), 1/4 when the reading fell outside its tick's wait (a new plant, another phase).
-        """
-        assert self._t0 is not None
-        period, spin = self._sample_period, self.cfg.daemon.realtime.spin
-        error = arrival - self._t0
-        error -= round(error / period) * period
-        if -spin <= error <= self._wait:
-            self._t0 += error / 16.0
-        else:
-            self._t0 += error / 4.0
-            self.phase_jumps += 1
+
+class LockStepDriver:
+    """Lock-step (tests, benchmarks): the readings drive the ticks, one per reading, and each
+    tick waits between its halves for the weights trained on its samples, at most
+    `lock_step_timeout`. `stale_after` sample times without a reading, on a timer, is stale."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.d = daemon
+        self._pending: _PendingTick | None = None
+        self._timeout: asyncio.TimerHandle | None = None
+        self._watchdog: asyncio.TimerHandle | None = None
+
+    def arrived(self, reading: Any, arrival: float, source: str) -> None:
+        """Zenoh's thread: every reading goes to the loop, in order."""
+        self.d._threadsafe(self._on_reading, reading, arrival)
+
+    def _on_reading(self, reading: Any, arrival: float) -> None:
+        if self._pending is not None:
+            return
+        start = time.monotonic()
+        samples = self.d.sense(reading, arrival)
+        if samples is None:
+            return
+        self.d.publish(samples)
+        self.d.metrics.tick(start, start - arrival)
+        pending = self._pending = _PendingTick(arrival, reading.stamp, frozenset(samples))
+        if not self.d.ctl.weights_cover(pending.stamp, pending.dofs):
+            self._disarm_watchdog()
+            timeout = self.d.cfg.daemon.lock_step_timeout
+            self._timeout = self.d.loop.call_later(timeout, self._finish)
+            return
+        self._finish()
+
+    def weights_installed(self) -> None:
+        pending = self._pending
+        if pending is not None and self.d.ctl.weights_cover(pending.stamp, pending.dofs):
+            self._finish()
+
+    def _finish(self) -> None:
+        assert self._pending is not None
+        arrival = self._pending.arrival
+        self._pending = None
+        if self._timeout is not None:
+            self._timeout.cancel()
+            self._timeout = None
+        self.d.act(arrival)
+        self._arm_watchdog(self.d.cfg.daemon.stale_after * self.d.sample_period)
 
     def _arm_watchdog(self, delay: float) -> None:
         self._disarm_watchdog()
-        self._watchdog = self.loop.call_later(delay, self._on_stale, self.loop.time() + delay)
+        due = self.d.loop.time() + delay
+        self._watchdog = self.d.loop.call_later(delay, self._on_stale, due)
 
     def _disarm_watchdog(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
 
-    def _on_stale(self, due: float, rearm: bool = True) -> None:
-        """No valid reading for `stale_after` sample times: stop the robot, say why."""
-        now = time.monotonic()
-        waited = self.cfg.daemon.stale_after * self.cfg.sample_time
-        reason = f"no valid sensor reading for {waited:.2f} s (sim): zero velocity, no samples"
-        if self._stale_since is None:
-            self._stale_since = now
-            log.warning("%s", reason)
-        last = self.ctl.reading
-        decision = self.ctl.stale(last.stamp if last else 0.0, self.loop.time() - due, reason)
-        self._send(decision)
-        self._publish_telemetry(decision)
-        self.metrics.stale_ticks += 1
-        if rearm:
-            self._arm_watchdog(self._sample_period)
+    def _on_stale(self, due: float) -> None:
+        self.d.stale(self.d.loop.time() - due)
+        self._arm_watchdog(self.d.sample_period)
 
     def close(self) -> None:
         self._disarm_watchdog()
-        if self._tick_timer is not None:
-            self._tick_timer.cancel()
-        publishers = [self._cmd, *self._specs.values(), *self._samples.values()]
-        for d in [*self._declared, *publishers, *self._telemetry.values()]:
-            d.undeclare()
+        if self._timeout is not None:
+            self._timeout.cancel()
 
 
 async def serve(
