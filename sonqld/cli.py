@@ -131,13 +131,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = _load(args.config, args.log_level, daemon=True)
         exit_now(asyncio.run(serve(cfg, args.metrics, lambda: load(args.config))))
     if args.command == "learn":
-        from sonqld.learner import check_device
+        from sonqld.learner import check_config
         from sonqld.learner import serve as learn
 
         cfg = _load(args.config, args.log_level)
-        problem = check_device(cfg.learner.device)
+        problem = check_config(cfg)
         if problem:
-            print(f"sonqld: invalid config: learner.device: {problem}", file=sys.stderr)
+            print(f"sonqld: invalid config: {problem}", file=sys.stderr)
             return 2
         exit_now(learn(cfg, lambda: load(args.config)))
     if args.command == "demo":

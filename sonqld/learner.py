@@ -59,7 +59,7 @@ from schemas import (
 from sonqld import admin, bus
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
-from sonqld.core import SONQLConfig
+from sonqld.core import LearningSettings, SONQLConfig
 from sonqld.learning import StreamLearner, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
@@ -482,9 +482,9 @@ class Learner:
             log.warning("rejected samples: %s", self.rejections.snapshot())
 
 
-def unsupported(config: SONQLConfig, device: str) -> str | None:
-    """Why a stream learning `config` cannot run on `device`, or None."""
-    if config.update == "sequential" and torch.device(device).type != "cpu":
+def unsupported(settings: LearningSettings, device: str) -> str | None:
+    """Why a stream learning with `settings` cannot run on `device`, or None."""
+    if settings.update == "sequential" and torch.device(device).type != "cpu":
         return (
             f"the sequential update runs on the CPU only, this learner's device is {device}: "
             'give the stream update = "batch" or run it on a CPU learner'
@@ -492,14 +492,23 @@ def unsupported(config: SONQLConfig, device: str) -> str | None:
     return None
 
 
-def check_device(device: str) -> str | None:
-    """Why `device` cannot be used, or None."""
+def check_config(cfg: AppConfig) -> str | None:
+    """Why the learner cannot start on `cfg` (`field: problem`), or None: a device it cannot
+    use, or learnt DOFs of the same file that could not run on it."""
     try:
-        dev = torch.device(device)
+        dev = torch.device(cfg.learner.device)
     except RuntimeError as exc:
-        return str(exc)
+        return f"learner.device: {exc}"
+    if dev.type not in ("cpu", "cuda"):
+        return f"learner.device: {cfg.learner.device!r} is neither cpu nor cuda[:N]"
+    for name, dof in cfg.dofs.items():
+        why = unsupported(dof.learning, cfg.learner.device)
+        if dof.controller == "sonql" and why is not None:
+            return f"dofs.{name}.learning.update: {why}"
     if dev.type == "cuda" and not torch.cuda.is_available():
-        return f"device {device!r}: no CUDA GPU here (torch {torch.__version__})"
+        return (
+            f"learner.device: {cfg.learner.device!r}: no CUDA GPU here (torch {torch.__version__})"
+        )
     return None
 
 

@@ -297,3 +297,34 @@ def test_a_config_error_names_the_behaviour() -> None:
     cfg = AppConfig(behavior="nothing_here")
     with pytest.raises(ConfigError, match="nothing_here"):
         cfg.behaviour()
+
+
+@pytest.mark.parametrize(
+    ("toml", "says"),
+    [
+        (
+            '[learner]\ndevice = "cuda"\n[dofs.yaw.learning]\nupdate = "sequential"\n',
+            "dofs.yaw.learning.update: the sequential update runs on the CPU only",
+        ),
+        ('[learner]\ndevice = "meta"\n', "neither cpu nor cuda"),
+        ('[learner]\ndevice = "cuda:0"\n', "no CUDA GPU here"),
+    ],
+)
+def test_a_learner_that_could_not_run_its_settings_is_refused_at_start(
+    tmp_path: Path, toml: str, says: str
+) -> None:
+    pytest.importorskip("torch")
+    import torch
+
+    if "no CUDA" in says and torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    path = tmp_path / "learner.toml"
+    path.write_text(toml)
+    done = subprocess.run(
+        [*SONQLD, "learn", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2 and says in done.stderr, done.stderr
