@@ -22,11 +22,15 @@ def _uris_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--robot", required=True, help="robot name, one key chunk of [a-z0-9_-]")
     p.add_argument("--config", help="UrisConfig as .json or .toml (default: built-in values)")
     _network_and_clock(p)
+    _realtime(p)
+
+
+def _realtime(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--realtime-priority",
         type=int,
         metavar="P",
-        help="run at SCHED_FIFO priority P, where allowed (the camera's frame clock)",
+        help="run at SCHED_FIFO priority P, where allowed (the plant's own clock)",
     )
     p.add_argument(
         "--spin",
@@ -83,6 +87,7 @@ def _mountain_car_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser
     p.add_argument("--robot", default="car1", help="robot name (default car1)")
     p.add_argument("--behavior", default="mountain_car", help="behaviour name (mountain_car)")
     _network_and_clock(p)
+    _realtime(p)
 
 
 def _network_and_clock(p: argparse.ArgumentParser) -> None:
@@ -117,7 +122,17 @@ def _run_mountain_car(args: argparse.Namespace, parser: argparse.ArgumentParser)
     try:
         conf = zenoh_config(args.zenoh_config, args.listen, args.connect)
         clock = None if args.lock_step else args.time_scale
-        asyncio.run(serve(args.robot, args.behavior, conf, time_scale=clock, seed=args.seed))
+        asyncio.run(
+            serve(
+                args.robot,
+                args.behavior,
+                conf,
+                time_scale=clock,
+                seed=args.seed,
+                realtime_priority=args.realtime_priority,
+                spin=args.spin,
+            )
+        )
     except zenoh.ZError as exc:
         logging.getLogger("plant_sim").error("zenoh: %s", exc)
         return 1

@@ -20,7 +20,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -71,7 +73,7 @@ class MountainCarPlant:
             stamp=self.seq * self.sample_time,
             states={DOF: [self.position, self.velocity]},
             rewards={DOF: reward},
-            **end,  # type: ignore[arg-type]
+            **end,
         )
         self.seq += 1
         return obs
@@ -110,11 +112,16 @@ async def serve(
     *,
     time_scale: float | None,
     seed: int | None = None,
+    realtime_priority: int | None = None,
+    spin: float = 0.0,
 ) -> int:
-    """Run the node until SIGTERM/SIGINT; returns the number of actions rejected."""
+    """Run the node until SIGTERM/SIGINT; returns the number of actions rejected.
+
+    `realtime_priority` (SCHED_FIFO, where allowed) and `spin` (scaled time: busy-wait the
+    last `spin` wall s before each step) keep the steps on time, as a plant's own clock is.
+    """
     validate_name(robot, "robot")
     plant = MountainCarPlant()
-    obs = plant.reset(seed)
     rejections = Rejections(log)
     loop = asyncio.get_running_loop()
     actions: asyncio.Queue[Action] = asyncio.Queue()
@@ -130,6 +137,11 @@ async def serve(
         with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
             loop.call_soon_threadsafe(actions.put_nowait, action)
 
+    if realtime_priority is not None:  # before zenoh.open: its threads inherit it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+        except (OSError, AttributeError) as exc:
+            log.warning("SCHED_FIFO refused (%s): normal scheduling", exc)
     session = zenoh.open(conf)
     try:
         out = session.declare_publisher(behaviour_key(robot, behavior, BehaviourTopic.OBSERVATION))
@@ -140,29 +152,16 @@ async def serve(
         mode = "lock-step" if time_scale is None else f"time scale {time_scale:g}"
         log.info("mountain car %s up (%s), actions on %s", robot, mode, action_key)
         notify(ready=True, status=f"mountain car {robot} up ({mode})")
-        out.put(encode(obs))
-        period = None if time_scale is None else plant.sample_time / time_scale
-        latest: Action | None = None
-        next_step = loop.time() + (period or 0.0)
-        while not stop.is_set():
-            timeout = RESEND_S if period is None else max(0.0, next_step - loop.time())
-            try:
-                async with asyncio.timeout(timeout):
-                    latest = await actions.get()
-                if period is None:
-                    obs = plant.step(latest)
-                    out.put(encode(obs))
-                continue
-            except TimeoutError:
-                pass
-            if period is None:
-                out.put(encode(obs))  # nobody answered: say it again, unchanged
-                continue
-            now = obs.stamp + plant.sample_time
-            fresh = latest is not None and latest.stamp + latest.ttl >= now
-            obs = plant.step(latest if fresh else Action(seq=0, stamp=now, actions={}, ttl=1.0))
-            out.put(encode(obs))
-            next_step += period
+
+        def publish(observation: Observation) -> None:
+            out.put(encode(observation))
+
+        obs = plant.reset(seed)
+        publish(obs)
+        if time_scale is None:
+            await _lock_step(plant, obs, actions, stop, publish)
+        else:
+            await _scaled(plant, obs, actions, stop, publish, time_scale, spin)
         notify(stopping=True)
         token.undeclare()
         sub.undeclare()
@@ -170,3 +169,58 @@ async def serve(
     finally:
         session.close()
     return sum(rejections.counts.values())
+
+
+async def _lock_step(
+    plant: MountainCarPlant,
+    obs: Observation,
+    actions: asyncio.Queue[Action],
+    stop: asyncio.Event,
+    publish: Callable[[Observation], None],
+) -> None:
+    """One step per action; the last observation again every RESEND_S while none comes."""
+    while not stop.is_set():
+        try:
+            async with asyncio.timeout(RESEND_S):
+                action = await actions.get()
+        except TimeoutError:
+            publish(obs)  # nobody answered: say it again, unchanged (same seq)
+            continue
+        obs = plant.step(action)
+        publish(obs)
+
+
+async def _scaled(
+    plant: MountainCarPlant,
+    obs: Observation,
+    actions: asyncio.Queue[Action],
+    stop: asyncio.Event,
+    publish: Callable[[Observation], None],
+    time_scale: float,
+    spin: float,
+) -> None:
+    """One step every sample_time / K wall s, with the newest action still in force (its
+    `stamp + ttl` not passed in simulated time), else coasting."""
+    loop = asyncio.get_running_loop()
+    period = plant.sample_time / time_scale
+    due = loop.time() + period
+    latest: Action | None = None
+    while not stop.is_set():
+        wait = due - loop.time() - spin
+        if wait > 0:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(wait):
+                    latest = await actions.get()
+            continue
+        while loop.time() < due:  # spin: the step goes out on time
+            pass
+        while not actions.empty():
+            latest = actions.get_nowait()
+        now = obs.stamp + plant.sample_time
+        fresh = latest is not None and latest.stamp + latest.ttl >= now
+        coast = Action(seq=0, stamp=now, actions={}, ttl=1.0)
+        obs = plant.step(latest if fresh and latest is not None else coast)
+        publish(obs)
+        due += period
+        if due < loop.time():  # overran whole periods: skip them, never burst
+            due = loop.time() + period

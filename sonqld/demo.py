@@ -334,8 +334,8 @@ def plant_argv(args: argparse.Namespace, cfg: AppConfig, endpoint: str) -> list[
         return [*argv, "--lock-step"]
     argv += ["--time-scale", str(args.time_scale)]
     rt = cfg.daemon.realtime
-    if args.plant == "uris" and rt.policy != "other":
-        # The camera's frame clock: readings on time, as the robot's hardware sends them.
+    if rt.policy != "other":
+        # The plant's own clock (URIS: the camera's frames): readings on time, as hardware.
         argv += ["--realtime-priority", str(rt.priority), "--spin", str(rt.spin)]
     return argv
 
