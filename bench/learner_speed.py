@@ -22,9 +22,9 @@ from sonqld.appconfig import load
 from sonqld.learning import StreamLearner
 
 
-def filled(config_path: str, dof: Dof, size: int) -> StreamLearner:
+def filled(config_path: str, dof: str, size: int) -> StreamLearner:
     cfg = load(config_path)
-    sonql = cfg.dof(dof).sonql(dof).model_copy(update={"density": 1e-9})
+    sonql = cfg.sonql(cfg.behaviour(), dof).model_copy(update={"density": 1e-9})
     learner = StreamLearner(sonql, seed=0)
     rng = np.random.default_rng(0)
     actions = sonql.actions()
@@ -51,7 +51,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for size in args.sizes:
-        learner = filled(args.config, Dof(args.dof), size)
+        learner = filled(args.config, args.dof, size)
         t = time.perf_counter()
         learner.sweep()
         first = time.perf_counter() - t

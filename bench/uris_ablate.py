@@ -3,9 +3,12 @@
     .venv/bin/python bench/uris_ablate.py NAME DOF SWEEPS SEEDS [DOF_OVR] [TOP_OVR] [CORE_OVR]
 
 SEEDS is a count (0..N-1) or a comma list; DOF_OVR a JSON object merged into the learnt
-DOF's [dofs.*] table (e.g. '{"averaging": 0.99}'), TOP_OVR one merged into top-level
-tables (e.g. '{"state": {"velocity_scale_yaw": 0.5}}', '{"wall": {"enabled": false}}'); CORE_OVR
-one merged into the core's SONQLConfig for fields the app config lacks ('{"clip_targets": true}').
+DOF's learning settings, its [dofs.*.learning] table (e.g. '{"averaging": 0.99}'), TOP_OVR one
+merged, table by table and recursively, into the behaviour's own settings, the [task] tables
+(e.g. '{"state": {"velocity_scale_yaw": 0.5}}' into [task.state], '{"wall": {"enabled":
+false}}', '{"dofs": {"yaw": {"n_actions": 11}}}'); CORE_OVR one merged into the learner's
+SONQLConfig alone, the daemon's left as the config says (`sonqld.episode.learn`'s `core`, e.g.
+'{"clip_targets": true}').
 Learning as `sonqld.episode.learn` (lock-step, SWEEPS per sample, 400 ticks), then the greedy
 policy 400 samples on the same plant seed against the PD reference (default UrisConfig, so
 the PD and the task's reward are never changed). Prints `RESULT ...` with the seeds >= 90 %.
@@ -22,18 +25,30 @@ from typing import Any
 import torch
 
 from plant_sim.uris.config import UrisConfig
+from plant_sim.uris.node import UrisPlant
+from plant_sim.uris.pd import evaluate as evaluate_pd
 from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+
+
+def merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `overrides` merged in, tables within tables too."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merged(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def trial_config(
     base: AppConfig, seed: int, dof_overrides: dict[str, Any], top_overrides: dict[str, Any]
 ) -> AppConfig:
     data = base.model_dump()
-    for d in base.learnt():
-        data["dofs"][d].update(dof_overrides)
-    for table, values in top_overrides.items():
-        data[table].update(values)
+    for d in base.learnt(base.behaviour()):
+        data["dofs"][d]["learning"].update(dof_overrides)
+    data["task"] = merged(data["task"], top_overrides)
     data["daemon"]["seed"] = seed
     data["learner"]["seed"] = seed
     return AppConfig.model_validate(data)
@@ -52,10 +67,10 @@ def main() -> None:
     t0 = time.time()
     for seed in seeds:
         cfg = trial_config(base, seed, dof_overrides, top_overrides)
-        learnt = episode.learn(cfg, uris, seed, 400, sweeps, core_overrides)
-        greedy = episode.evaluate(cfg, uris, seed, 400, learnt.layers)
-        pd = episode.pd_reference(uris, seed, 400)
-        d = cfg.learnt()[0]
+        learnt = episode.learn(cfg, UrisPlant(uris), seed, 400, sweeps, core_overrides)
+        greedy = episode.evaluate(cfg, UrisPlant(uris), seed, 400, learnt.layers)
+        pd = evaluate_pd(uris, seed, 400)
+        d = cfg.learnt(cfg.behaviour())[0]
         ratios.append(100 * greedy[d] / pd[d])
         online = episode.mean(learnt.rewards[d][-100:])
         print(

@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plant_sim.uris.config import Dof, UrisConfig
+from plant_sim.uris.config import UrisConfig
+from plant_sim.uris.node import UrisPlant
+from plant_sim.uris.pd import evaluate as evaluate_pd
 from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.core import Layers, q_values
@@ -32,8 +34,8 @@ TARGET = 0.9
 
 def trial_config(base: AppConfig, seed: int, overrides: dict[str, object]) -> AppConfig:
     data = base.model_dump()
-    for dof in base.learnt():
-        data["dofs"][dof].update(overrides)
+    for dof in base.learnt(base.behaviour()):
+        data["dofs"][dof]["learning"].update(overrides)
     data["daemon"]["seed"] = seed
     data["learner"]["seed"] = seed
     return AppConfig.model_validate(data)
@@ -55,18 +57,19 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     if sweeps is None:
         raise SystemExit("the config's learner sweeps continuously: give --sweeps N")
     uris = UrisConfig()
+    learnt_dofs = base.learnt(base.behaviour())
     trials = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = trial_config(base, seed, overrides)
         t0 = time.perf_counter()
-        learnt = episode.learn(cfg, uris, seed, TICKS, sweeps)
-        greedy = episode.evaluate(cfg, uris, seed, TICKS, learnt.layers)
-        pd = episode.pd_reference(uris, seed, TICKS)
+        learnt = episode.learn(cfg, UrisPlant(uris), seed, TICKS, sweeps)
+        greedy = episode.evaluate(cfg, UrisPlant(uris), seed, TICKS, learnt.layers)
+        pd = evaluate_pd(uris, seed, TICKS)
         trial = {
             "seed": seed,
             "seconds": time.perf_counter() - t0,
             "dofs": {
-                d.value: {
+                d: {
                     "greedy": greedy[d],
                     "pd": pd[d],
                     "ratio": greedy[d] / pd[d],
@@ -74,11 +77,10 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                     "online_mean_last100": episode.mean(learnt.rewards[d][-100:]),
                     "avg20": learnt.avg20[d],
                 }
-                for d in cfg.learnt()
+                for d in learnt_dofs
             },
             "layers": {
-                d.value: [(w.tolist(), b.tolist()) for w, b in learnt.layers[d]]
-                for d in cfg.learnt()
+                d: [(w.tolist(), b.tolist()) for w, b in learnt.layers[d]] for d in learnt_dofs
             },
         }
         trials.append(trial)
@@ -89,17 +91,17 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         )
         print(f"seed {seed:3d}  {cells}  ({trial['seconds']:.0f} s)", flush=True)
     summary = {}
-    for d in base.learnt():
-        ratios = [t["dofs"][d.value]["ratio"] for t in trials]  # type: ignore[index]
-        summary[d.value] = {
+    for d in learnt_dofs:
+        ratios = [t["dofs"][d]["ratio"] for t in trials]  # type: ignore[index]
+        summary[d] = {
             "median_ratio": statistics.median(ratios),
             "mean_ratio": statistics.fmean(ratios),
             "seeds_at_90pct": sum(r >= TARGET for r in ratios),
             "seeds": len(ratios),
         }
-        s = summary[d.value]
+        s = summary[d]
         print(
-            f"{d.value}: {s['seeds_at_90pct']}/{s['seeds']} seeds ≥ 90 % of PD, "
+            f"{d}: {s['seeds_at_90pct']}/{s['seeds']} seeds ≥ 90 % of PD, "
             f"median {100 * s['median_ratio']:.0f} %, mean {100 * s['mean_ratio']:.0f} %"
         )
     return {
@@ -121,11 +123,12 @@ def figures(results: dict[str, object], cfg: AppConfig, out: Path, tag: str) -> 
 
     trials: list[dict] = results["trials"]  # type: ignore[assignment]
     paths = []
-    for dof in cfg.learnt():
-        sc = cfg.dof(dof).sonql(dof)
+    behaviour = cfg.behaviour()
+    for dof in cfg.learnt(behaviour):
+        sc = cfg.sonql(behaviour, dof)
         layers: Layers = [
             (np.asarray(w, np.float32), np.asarray(b, np.float32))
-            for w, b in trials[0]["layers"][dof.value]
+            for w, b in trials[0]["layers"][dof]
         ]
         grid = np.linspace(-1, 1, 81)
         pos, vel = np.meshgrid(grid, grid, indexing="xy")
@@ -134,17 +137,17 @@ def figures(results: dict[str, object], cfg: AppConfig, out: Path, tag: str) -> 
         action = sc.actions()[np.argmax(q, axis=1)].reshape(pos.shape)
         fig, ax = plt.subplots(figsize=(5, 4))
         im = ax.pcolormesh(pos, vel, action, cmap="coolwarm", shading="auto")
-        fig.colorbar(im, ax=ax, label="set-point (m/s)" if dof is Dof.X else "set-point (rad/s)")
+        fig.colorbar(im, ax=ax, label=f"set-point ({behaviour.dofs[dof].action_unit})")
         ax.set_xlabel("image position")
         ax.set_ylabel("image velocity (scaled)")
-        ax.set_title(f"learnt {dof.value} policy, seed {trials[0]['seed']}")
-        p = out / f"uris-{dof.value}-policy{tag}.png"
+        ax.set_title(f"learnt {dof} policy, seed {trials[0]['seed']}")
+        p = out / f"uris-{dof}-policy{tag}.png"
         fig.savefig(p, dpi=110, bbox_inches="tight")
         plt.close(fig)
         paths.append(p)
 
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        curves = [np.asarray(t["dofs"][dof.value]["avg20"]) for t in trials[:6]]
+        curves = [np.asarray(t["dofs"][dof]["avg20"]) for t in trials[:6]]
         n = min(len(c) for c in curves)
         ticks = np.arange(n) + 1
         for c in curves:
@@ -153,9 +156,9 @@ def figures(results: dict[str, object], cfg: AppConfig, out: Path, tag: str) -> 
         ax.set_xlabel("learning iteration (0.3 s)")
         ax.set_ylabel("reward, mean of last 20")
         ax.set_ylim(-1.05, 1.05)
-        ax.set_title(f"{dof.value}: six learning trials")
+        ax.set_title(f"{dof}: six learning trials")
         ax.legend(loc="lower right")
-        p = out / f"uris-{dof.value}-learning{tag}.png"
+        p = out / f"uris-{dof}-learning{tag}.png"
         fig.savefig(p, dpi=110, bbox_inches="tight")
         plt.close(fig)
         paths.append(p)

@@ -2,7 +2,9 @@
 
 Kinds: random bytes, msgpack of the wrong shape, NaN/inf in valid messages, huge arrays and
 payloads, wrong schema versions, and valid messages with replayed or out-of-order sequence
-numbers (or an absurd weights version). Nothing here may crash or stall a process.
+numbers (or an absurd weights version). Nothing here may crash or stall a process. The stream
+spec's mutations never decode to other learning settings (those would rightly restart the
+stream): each is refused, or is the daemon's own spec less a field with a default.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from schemas import (
     LearningSample,
     PlantTopic,
     SensorReading,
+    StreamSpec,
     StreamTopic,
     VelocityCommand,
     Weights,
@@ -31,6 +34,8 @@ from schemas import (
 )
 from schemas.examples import examples
 from schemas.messages import WireMessage
+from sonqld.appconfig import CONFIG_DIR, load
+from sonqld.daemon import stream_spec
 
 BIG_VERSION = 2**62
 
@@ -95,6 +100,12 @@ def _weights(rng: random.Random) -> Iterator[tuple[str, bytes]]:
     yield "huge_array", _pack(big)
 
 
+def _spec() -> StreamSpec:
+    """The spec the daemon of `procs.Rig` publishes for `STREAM`."""
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    return stream_spec(cfg, cfg.behaviour(), STREAM.dof)
+
+
 def payloads(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
     """Per key: (kind, payload) pairs, one round of every kind."""
     reading = _example(SensorReading)
@@ -107,6 +118,7 @@ def payloads(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
         plant_key(ROBOT, PlantTopic.VELOCITY_COMMAND): list(_mutations(command, rng)),
         stream_key(STREAM, StreamTopic.SAMPLES): list(_mutations(sample, rng)),
         stream_key(STREAM, StreamTopic.WEIGHTS): list(_weights(rng)),
+        stream_key(STREAM, StreamTopic.SPEC): list(_mutations(_spec(), rng)),
     }
     for seq in (0, 1, 0, 5, 3):  # replayed and out of order, from a foreign source
         out[plant_key(ROBOT, PlantTopic.SENSORS)].append(

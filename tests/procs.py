@@ -37,8 +37,9 @@ from schemas import (
     plant_key,
     stream_key,
 )
-from sonqld import admin
+from sonqld import admin, bus
 from sonqld.appconfig import CONFIG_DIR, load
+from sonqld.daemon import stream_spec
 from sonqld.demo import free_port
 
 WAIT_S = 30.0
@@ -172,6 +173,13 @@ class Rig:
         wait_for(lambda: role in self.seen.alive or proc.poll() is not None, f"{role} up")
         assert proc.poll() is None, self.log(role)[-3000:]
         return proc
+
+    def publish_spec(self, stream: StreamId = STREAM) -> None:
+        """Publish `stream`'s spec as its daemon would (cached for late joiners), for a
+        learner the test feeds samples itself: a learner builds a stream from its spec."""
+        pub = bus.latest_publisher(self.session, stream_key(stream, StreamTopic.SPEC))
+        self.stack.callback(pub.undeclare)
+        pub.put(encode(stream_spec(self.cfg, self.cfg.behaviour(), stream.dof)))
 
     def log(self, role: str) -> str:
         return (self.tmp / f"{role}.log").read_text(errors="replace")

@@ -18,7 +18,11 @@ def _run(*argv: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.parametrize(
     ("toml", "field", "fix"),
     [
-        ("[dofs.yaw]\nepsilon = 2.0\n", "dofs.yaw.epsilon", "less than or equal to 1"),
+        (
+            "[dofs.yaw.learning]\nepsilon = 2.0\n",
+            "dofs.yaw.learning.epsilon",
+            "less than or equal to 1",
+        ),
         (
             "[learner]\ncheckpoint_keep = 0\n",
             "learner.checkpoint_keep",

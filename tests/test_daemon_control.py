@@ -7,18 +7,23 @@ import sys
 
 import numpy as np
 import pytest
+from learning_defaults import dof_config
 
 from plant_sim.uris.config import Dof
 from schemas import DofMeasurement, Pose2D, SensorReading, Weights
-from sonqld.appconfig import AppConfig, DofConfig
+from sonqld.appconfig import AppConfig
 from sonqld.control import Controller, WeightsRejected, check_weights
 
 
 def config(**daemon: object) -> AppConfig:
     return AppConfig(
-        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()},
+        dofs={Dof.YAW: dof_config(), Dof.X: dof_config()},
         daemon={"seed": 1, **daemon},
     )
+
+
+def controller(cfg: AppConfig) -> Controller:
+    return Controller(cfg, cfg.behaviour())
 
 
 def reading(
@@ -46,7 +51,7 @@ def reading(
 
 def weights_favouring(cfg: AppConfig, dof: Dof, sign: float, version: int = 1) -> Weights:
     """A network whose Q grows with `sign` × action: greedy picks an end of the range."""
-    sizes = cfg.dof(dof).sonql(dof).layer_sizes  # (3, 6, 1)
+    sizes = cfg.sonql(cfg.behaviour(), dof).layer_sizes  # (3, 6, 1)
     w1 = np.zeros((sizes[1], sizes[0]), np.float32)
     w1[0, 2] = sign
     w2 = np.zeros((1, sizes[1]), np.float32)
@@ -67,15 +72,15 @@ def install(ctl: Controller, dof: Dof, w: Weights) -> bool:
 def greedy_to_the_top(dof: Dof, **tables: object) -> Controller:
     """Both DOFs learnt (`tables` over the config), `dof` greedy on weights that pick its
     largest action."""
-    cfg = AppConfig(dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig()}, daemon={"seed": 1}, **tables)
-    ctl = Controller(cfg)
+    cfg = AppConfig(dofs={Dof.YAW: dof_config(), Dof.X: dof_config()}, daemon={"seed": 1}, **tables)
+    ctl = controller(cfg)
     assert install(ctl, dof, weights_favouring(cfg, dof, 1.0))
-    ctl.learnt[dof].epsilon = 0.0
+    ctl.set_epsilon(dof, 0.0)
     return ctl
 
 
 def test_first_reading_gives_no_sample_then_transitions_carry_the_executed_action() -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     assert ctl.sense(reading(0, yaw=0.1)) == {}
     ctl.act(0.0)
     samples = ctl.sense(reading(1, yaw=0.7, applied=(0.0, 0.25)))
@@ -95,14 +100,14 @@ def test_first_reading_gives_no_sample_then_transitions_carry_the_executed_actio
     [(0.1, True, 1.0), (-0.2, True, 1.0), (0.4, True, 0.0), (-0.6, True, -1.0), (0.0, False, -1.0)],
 )
 def test_reward_regions(position: float, visible: bool, expected: float) -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     ctl.sense(reading(0))
     ctl.act(0.0)
     assert ctl.sense(reading(1, yaw=position, visible=visible))[Dof.YAW].reward == expected
 
 
 def test_without_weights_it_explores_and_says_so() -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     actions = set()
     for seq in range(30):
         ctl.sense(reading(seq))
@@ -118,9 +123,9 @@ def test_without_weights_it_explores_and_says_so() -> None:
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_greedy_action_follows_the_weights(sign: float) -> None:
     cfg = config()
-    ctl = Controller(cfg)
+    ctl = controller(cfg)
     assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, sign))
-    ctl.learnt[Dof.YAW].epsilon = 0.0
+    ctl.set_epsilon(Dof.YAW, 0.0)
     ctl.sense(reading(0))
     d = ctl.act(0.0)
     assert d.command.setpoints["yaw"] == pytest.approx(0.5 * sign)
@@ -130,7 +135,7 @@ def test_greedy_action_follows_the_weights(sign: float) -> None:
 
 def test_weights_validation_shape_and_version() -> None:
     cfg = config()
-    ctl = Controller(cfg)
+    ctl = controller(cfg)
     wrong = Weights.from_arrays(
         [
             (np.zeros((4, 3), np.float32), np.zeros(4, np.float32)),
@@ -167,7 +172,7 @@ def test_wall_guard_overrides_forward_surge_and_the_sample_keeps_what_ran() -> N
 
 @pytest.mark.parametrize("enabled", [True, False])
 def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: bool) -> None:
-    ctl = greedy_to_the_top(Dof.X, lost={"enabled": enabled})
+    ctl = greedy_to_the_top(Dof.X, task={"lost": {"enabled": enabled}})
     ctl.sense(reading(0, x=-1.0, visible=False))
     d = ctl.act(0.0)
     t = d.telemetry[Dof.X]
@@ -183,7 +188,7 @@ def test_a_lost_target_stops_the_learnt_surge_unless_the_guard_is_off(enabled: b
 
 @pytest.mark.parametrize("search", [True, False])
 def test_with_search_a_lost_target_turns_the_learnt_yaw_to_its_last_side(search: bool) -> None:
-    ctl = greedy_to_the_top(Dof.YAW, lost={"search": search})  # greedy: full left
+    ctl = greedy_to_the_top(Dof.YAW, task={"lost": {"search": search}})  # greedy: full left
     near_wall_facing_out = Pose2D(x=2.0, y=0.0, yaw=0.1)
     ctl.sense(reading(0, yaw=-1.0, visible=False, pose=near_wall_facing_out))  # lost right
     d = ctl.act(0.0)
@@ -204,10 +209,10 @@ def test_random_actions_are_held_for_explore_hold_ticks_and_stay_a_share_epsilon
     hold: int,
 ) -> None:
     cfg = AppConfig(
-        dofs={Dof.YAW: DofConfig(explore_hold=hold), Dof.X: DofConfig(controller="pd")},
+        dofs={Dof.YAW: dof_config(explore_hold=hold), Dof.X: dof_config("reference")},
         daemon={"seed": 1},
     )
-    ctl = Controller(cfg)
+    ctl = controller(cfg)
     assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, 1.0))  # greedy: +0.5
     proposed = []
     for seq in range(6000):
@@ -230,7 +235,7 @@ def test_random_actions_are_held_for_explore_hold_ticks_and_stay_a_share_epsilon
 
 
 def test_stale_sensor_stops_and_breaks_the_transition() -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     ctl.sense(reading(0))
     ctl.act(0.0)
     d = ctl.stale(0.9, 0.0, "no reading")
@@ -242,7 +247,7 @@ def test_stale_sensor_stops_and_breaks_the_transition() -> None:
 
 
 def test_repeated_and_incomplete_readings_are_not_accepted() -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     assert ctl.accept(reading(3))
     ctl.sense(reading(3))
     assert not ctl.accept(reading(3))
@@ -252,7 +257,7 @@ def test_repeated_and_incomplete_readings_are_not_accepted() -> None:
 
 
 def test_average_reward_over_the_last_20() -> None:
-    ctl = Controller(config())
+    ctl = controller(config())
     ctl.sense(reading(0))
     ctl.act(0.0)
     for seq in range(1, 31):
@@ -263,7 +268,7 @@ def test_average_reward_over_the_last_20() -> None:
 
 def test_lock_step_waits_for_weights_covering_the_sample() -> None:
     cfg = config()
-    ctl = Controller(cfg)
+    ctl = controller(cfg)
     both = (Dof.X, Dof.YAW)
     assert not ctl.weights_cover(0.3, both)
     w = weights_favouring(cfg, Dof.YAW, 1.0).model_copy(update={"stamp": 0.3})
@@ -276,9 +281,11 @@ def test_lock_step_waits_for_weights_covering_the_sample() -> None:
 
 def test_without_learn_lost_transitions_touching_an_unseen_target_are_not_sampled() -> None:
     cfg = AppConfig(
-        dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig(learn_lost=False)}, daemon={"seed": 1}
+        dofs={Dof.YAW: dof_config(), Dof.X: dof_config()},
+        task={"dofs": {"x": {"learn_lost": False}}},
+        daemon={"seed": 1},
     )
-    ctl = Controller(cfg)
+    ctl = controller(cfg)
     seen = [True, True, False, False, True, True]
     sampled: dict[Dof, list[int]] = {Dof.X: [], Dof.YAW: []}
     for seq, visible in enumerate(seen):

@@ -178,13 +178,14 @@ def test_sighup_reloads_live_fields_and_admin_controls_both_processes(
 
     # SIGHUP: ε and the reward regions are live; the seed needs a restart and says so.
     data = rig.cfg.model_dump(mode="json")
-    data["dofs"]["yaw"]["epsilon"] = 0.05
+    data["dofs"]["yaw"]["learning"]["epsilon"] = 0.05
     data["daemon"]["seed"] = 9
     rig.write_config(data)
     daemon.send_signal(signal.SIGHUP)
     wait_for(lambda: seen.last("telemetry").epsilon == 0.05, "ε from the reloaded file")
     log = rig.log("daemon")
-    assert "SIGHUP: dofs.yaw.epsilon: 0.3 -> 0.05" in log and "needs a restart: daemon.seed" in log
+    assert "SIGHUP: dofs.yaw.learning.epsilon: 0.3 -> 0.05" in log
+    assert "needs a restart: daemon.seed" in log
     (d,) = [r for r in rig.admin("status") if r.status["role"] == "daemon"]
     assert "epsilon" in str(d.status["last_reload"])
 
@@ -240,6 +241,7 @@ def test_a_truncated_newest_checkpoint_is_reported_and_the_previous_generation_u
     tmp_path: Path, stack: ExitStack
 ) -> None:
     rig = Rig(stack, tmp_path, learner={"checkpoint_period": 1000.0})
+    rig.publish_spec()  # what the daemon would publish: the stream's settings
     learner = rig.start("learner")
     pub = bus.stream_publisher(rig.session, stream_key(STREAM, StreamTopic.SAMPLES))
     stack.callback(pub.undeclare)

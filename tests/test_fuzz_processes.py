@@ -60,7 +60,7 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
         versions = {t.weights_version for _, t in seen.telemetry}
         commands = [c for _, c in seen.commands if c.source == rig.cfg.behavior]  # the daemon's
     assert max(versions) < BIG_VERSION, "fuzzed weights reached the control loop"
-    limits = {d.value: rig.cfg.dof(d).limit(d) for d in rig.cfg.dofs}
+    limits = {d: spec.action_high for d, spec in rig.cfg.behaviour().dofs.items()}
     for c in commands:
         assert all(abs(v) <= limits[d] for d, v in c.setpoints.items()), c
     (learner,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
@@ -75,6 +75,9 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
         "foreign_source",
     ):
         assert f"samples:{reason}" in text, text
+    for reason in ("not_msgpack", "too_large", "wrong_schema", "version", "invalid", "non_finite"):
+        assert f"spec:{reason}" in text, text  # the learner's subscription to the daemon's spec
+    assert "spec_changed" not in text, text  # no fuzzed spec restarted the stream
     assert "admin/status:" in text or "admin/status:" in str(rejected)
     plant_log = rig.log("plant")
     cmd_key = plant_key(ROBOT, PlantTopic.VELOCITY_COMMAND)

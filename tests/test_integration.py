@@ -23,6 +23,7 @@ import pytest
 import zenoh
 
 from plant_sim.uris.config import Dof, UrisConfig
+from plant_sim.uris.node import UrisPlant
 from plant_sim.uris.pd import evaluate, hold_still
 from schemas import (
     LearningSample,
@@ -39,6 +40,7 @@ from schemas import (
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.cli import build_parser
+from sonqld.daemon import stream_spec
 from sonqld.demo import demo_config, free_port
 
 WAIT_S = 30.0
@@ -90,7 +92,7 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     curve = summary["reward_curve"]["yaw"]["avg20"]
     assert len(curve) >= 99
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
-    reference = episode.learn(cfg, UrisConfig(), seed=0, ticks=len(curve) + 1, sweeps=5)
+    reference = episode.learn(cfg, UrisPlant(UrisConfig()), seed=0, ticks=len(curve) + 1, sweeps=5)
     assert curve == reference.avg20[Dof.YAW][: len(curve)]  # bit for bit, over the bus
     greedy = summary["evaluation"]["yaw"]["greedy"]
     assert greedy > evaluate(UrisConfig(), 0, 400, hold_still)[Dof.YAW] + 0.3
@@ -111,7 +113,8 @@ def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Pat
     waits only for the DOFs that sent a sample (else 5 s, `lock_step_timeout`, per skip)."""
     conf = tmp_path / "both.json"
     data = load(CONFIG_DIR / "uris-both.toml").model_dump()
-    data["dofs"][Dof.YAW]["learn_lost"], data["lost"]["search"] = True, False
+    task = data["task"]
+    task["dofs"][Dof.YAW]["learn_lost"], task["lost"]["search"] = True, False
     conf.write_text(AppConfig.model_validate(data).model_dump_json())
     out = tmp_path / "demo"
     argv = [sys.executable, "-m", "sonqld.cli", "demo", "--config", str(conf), "--dof", "both"]
@@ -125,7 +128,8 @@ def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Pat
     assert summary["wall_seconds"] < 60  # ≈ 4 s; 20 waits for x would take 100 s
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
     curves = {d: summary["reward_curve"][d.value]["avg20"] for d in Dof}
-    reference = episode.learn(cfg, UrisConfig(), seed=0, ticks=len(curves[Dof.X]) + 1, sweeps=3)
+    ticks = len(curves[Dof.X]) + 1
+    reference = episode.learn(cfg, UrisPlant(UrisConfig()), seed=0, ticks=ticks, sweeps=3)
     for d, curve in curves.items():
         assert curve == reference.avg20[d][: len(curve)]
 
@@ -193,6 +197,11 @@ def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blin
         ),
     ]
     stack.callback(lambda: [s.undeclare() for s in subs])
+    # The stream's spec, as the daemon publishes it (cached): the learner builds the stream
+    # from it, before any daemon is up.
+    spec = bus.latest_publisher(session, stream_key(STREAM, StreamTopic.SPEC))
+    stack.callback(spec.undeclare)
+    spec.put(encode(stream_spec(cfg, cfg.behaviour(), STREAM.dof)))
     sonqld = [sys.executable, "-m", "sonqld.cli"]
     learner = spawn(stack, [*sonqld, "learn", "--config", str(config_file)], tmp_path / "l.log")
     wait_for(lambda: "learner" in alive, "the learner's token")

@@ -9,12 +9,14 @@ from itertools import pairwise
 from pathlib import Path
 
 import zenoh
+from learning_defaults import dof_config, sonql_config
 from procs import STREAM, Rig, wait_for
 
 from plant_sim.uris.config import Dof, UrisConfig
+from plant_sim.uris.node import UrisPlant
 from schemas import LearningSample, StreamTopic, Weights, decode, encode, stream_key
 from sonqld import bus, episode
-from sonqld.appconfig import AppConfig, DofConfig
+from sonqld.appconfig import AppConfig
 from sonqld.control import check_weights
 from sonqld.learning import StreamLearner, stream_seed
 
@@ -31,7 +33,7 @@ def sample(seq: int, position: float = 0.1) -> LearningSample:
 
 
 def learner() -> StreamLearner:
-    return StreamLearner(DofConfig().sonql(Dof.YAW), seed=3)
+    return StreamLearner(sonql_config(Dof.YAW), seed=3)
 
 
 def test_samples_count_gaps_and_ignore_repeats_and_wrong_sizes() -> None:
@@ -67,8 +69,10 @@ def test_stream_seeds_differ_per_stream_and_base() -> None:
 
 
 def test_lock_step_reference_is_deterministic_and_learns_something() -> None:
-    cfg = AppConfig(dofs={Dof.YAW: DofConfig(), Dof.X: DofConfig(controller="pd")})
-    runs = [episode.learn(cfg, UrisConfig(), seed=2, ticks=40, sweeps=1) for _ in range(2)]
+    cfg = AppConfig(dofs={Dof.YAW: dof_config(), Dof.X: dof_config("reference")})
+    runs = [
+        episode.learn(cfg, UrisPlant(UrisConfig()), seed=2, ticks=40, sweeps=1) for _ in range(2)
+    ]
     assert runs[0].avg20 == runs[1].avg20
     assert len(runs[0].rewards[Dof.YAW]) == 39  # the first tick has no transition yet
     assert runs[0].db_size[Dof.YAW] > 5
@@ -141,6 +145,7 @@ def test_k_sweeps_per_sample_publish_at_once_then_per_period_and_the_last_sample
 
     sub = rig.session.declare_subscriber(key, on)
     stack.callback(sub.undeclare)
+    rig.publish_spec()  # what the daemon would publish: the stream's settings
     rig.start("learner")
     pub = bus.stream_publisher(rig.session, stream_key(STREAM, StreamTopic.SAMPLES))
     stack.callback(pub.undeclare)

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from learning_defaults import sonql_config
 
-from plant_sim.uris.config import Dof
 from schemas import LearningSample
-from sonqld.appconfig import DofConfig
 from sonqld.checkpoint import CheckpointStore
 from sonqld.core import SONQLConfig, q_values
 from sonqld.core.returns import NStepFolder, Transition
@@ -145,7 +144,7 @@ def sample(seq: int, position: float, next_position: float) -> LearningSample:
 
 
 def test_the_learner_folds_what_the_daemon_executed_and_breaks_at_skips_and_gaps() -> None:
-    ln = StreamLearner(DofConfig(n_step=2, density=1e-3).sonql(Dof.YAW), seed=3)
+    ln = StreamLearner(sonql_config("yaw", n_step=2, density=1e-3), seed=3)
     ln.add(sample(0, 0.0, 0.1))
     assert ln.db_size == 0  # waiting for the transition that continues it
     ln.add(sample(1, 0.1, 0.2))
@@ -160,7 +159,7 @@ def test_the_learner_folds_what_the_daemon_executed_and_breaks_at_skips_and_gaps
 def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     tmp_path: Path,
 ) -> None:
-    cfg = DofConfig(n_step=3, density=1e-3).sonql(Dof.YAW)
+    cfg = sonql_config("yaw", n_step=3, density=1e-3)
     a = StreamLearner(cfg, seed=3)
     for i in range(4):
         a.take(sample(i, 0.1 * i, 0.1 * (i + 1)), source="pub", now=float(i))
@@ -179,6 +178,6 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     for name in ("state", "reward", "next_state", "steps", "valid"):
         np.testing.assert_array_equal(getattr(b.sonql.db, name), getattr(a.sonql.db, name))
     np.testing.assert_array_equal(b.sonql.weights[0].numpy(), a.sonql.weights[0].numpy())
-    shorter = StreamLearner(DofConfig(n_step=2, density=1e-3).sonql(Dof.YAW), seed=3)
+    shorter = StreamLearner(sonql_config("yaw", n_step=2, density=1e-3), seed=3)
     shorter.restore(loaded.payload, "s0/", now=5.0)
     assert list(shorter.folder.pending) == pending[-1:]  # the newest n - 1 of them
