@@ -3,6 +3,7 @@
 import numpy as np
 
 from schemas.messages import (
+    Action,
     AdminReply,
     AdminRequest,
     DofMeasurement,
@@ -10,8 +11,10 @@ from schemas.messages import (
     LearnerStats,
     LearningSample,
     Mode,
+    Observation,
     Pose2D,
     SensorReading,
+    StreamSpec,
     TargetPosition,
     Telemetry,
     VelocityCommand,
@@ -95,4 +98,36 @@ def examples() -> list[WireMessage]:
         AdminReply(
             ok=True, message="epsilon set", status={"epsilon": 0.1, "mode": "learning", "tick": 41}
         ),
+        StreamSpec(
+            kind="target_following",
+            sample_time=0.3,
+            state_names=["image_position", "image_velocity"],
+            action_unit="rad/s",
+            sonql={
+                "state_low": [-1.0, -1.0],
+                "state_high": [1.0, 1.0],
+                "action_low": -0.5,
+                "action_high": 0.5,
+                "n_actions": 21,
+                "reward_low": -1.0,
+                "reward_high": 1.0,
+                "hidden": [6],
+                "gamma": 0.9,
+                "epsilon": 0.3,
+                "density": 0.4,
+                "update": "sequential",
+                "learning_rate": 0.1,
+                "td_clip": None,
+            },
+        ),
+        Observation(
+            seq=200,
+            stamp=20.0,
+            states={"force": [-0.52, 0.013]},
+            rewards={"force": -1.0},
+            terminal=False,
+            end_states={"force": [-0.31, 0.021]},
+            applied={"force": 1.0},
+        ),
+        Action(seq=200, stamp=20.0, actions={"force": -1.0}, ttl=0.25),
     ]

@@ -14,7 +14,6 @@ from __future__ import annotations
 import fnmatch
 import json
 import tomllib
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, Self
 
@@ -202,6 +201,10 @@ LIVE_FIELDS = (
 behaviour adds its own under `task.` (`Behaviour.live_settings`)."""
 
 
+DAEMONS = ("dofs.", "task.", "daemon.")
+"""The tables only the daemon reads (the learner's reload leaves them be)."""
+
+
 class Change(NamedTuple):
     """One config value a reload changed."""
 
@@ -223,19 +226,27 @@ def _flat(data: object, prefix: str = "") -> dict[str, object]:
 
 
 def live_update(
-    old: AppConfig, new: AppConfig, task_fields: Sequence[str] = ()
+    old: AppConfig, new: AppConfig, behaviour: Behaviour | None = None
 ) -> tuple[AppConfig, list[Change], list[str]]:
     """`old` with the live fields that differ in `new` taken over: (config, applied, ignored).
 
-    Live are LIVE_FIELDS and the behaviour's `task_fields` (its `live_settings`); `ignored`
-    lists the changed paths that need a restart.
+    Live are LIVE_FIELDS and, for the daemon (`behaviour` given), the behaviour's
+    `live_settings` under `task.`, both tasks compared with the behaviour's defaults filled
+    in. The learner (no `behaviour`) has no say in the daemon's tables (`dofs`, `task`,
+    `daemon`): their changes are neither applied nor listed. `ignored` lists the changed
+    paths that need a restart.
     """
-    live = (*LIVE_FIELDS, *(f"task.{f}" for f in task_fields))
-    a, b = _flat(old.model_dump(mode="json")), _flat(new.model_dump(mode="json"))
-    merged = old.model_dump(mode="json")
+    live = list(LIVE_FIELDS)
+    before, after = old.model_dump(mode="json"), new.model_dump(mode="json")
+    if behaviour is not None:
+        live += [f"task.{f}" for f in behaviour.live_settings]
+        for data in (before, after):
+            data["task"] = behaviour.Settings.model_validate(data["task"]).model_dump(mode="json")
+    a, b = _flat(before), _flat(after)
+    merged = before
     applied, ignored = [], []
     for path in sorted(set(a) | set(b)):
-        if a.get(path) == b.get(path):
+        if a.get(path) == b.get(path) or (behaviour is None and path.startswith(DAEMONS)):
             continue
         if path in a and path in b and any(fnmatch.fnmatchcase(path, p) for p in live):
             node = merged

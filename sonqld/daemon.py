@@ -374,7 +374,7 @@ class Daemon:
             log.error("SIGHUP: config not reloaded: %s", exc)
             notify(ready=True, status=f"reload failed: {exc}")
             return
-        merged, applied, ignored = live_update(self.cfg, new, self.ctl.behaviour.live_settings)
+        merged, applied, ignored = live_update(self.cfg, new, self.ctl.behaviour)
         self.ctl.reconfigure(merged, applied)
         self.cfg = merged
         self.last_reload = "; ".join(map(str, applied)) or "nothing changed live"

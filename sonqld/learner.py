@@ -171,7 +171,7 @@ class Learner:
         """The stream of samples `key`, built for `config` if it is new; None if this
         learner cannot run it (said and counted)."""
         old = self.streams.get(key)
-        if old is not None and old.learner.sonql.config == config:
+        if old is not None and same_learning(old.learner.sonql.config, config):
             return old
         try:
             sid, _ = parse_stream_key(key)
@@ -206,10 +206,11 @@ class Learner:
         while self.spec_inbox:
             key, config = self.spec_inbox.popleft()
             self.specs[key] = config
+            held = self.waiting.pop(key, ())
             if self._stream(key, config) is not None:
-                self.inbox.extendleft(
-                    (key, source, sample) for source, sample in reversed(self.waiting.pop(key, ()))
-                )
+                self.inbox.extendleft((key, source, sample) for source, sample in reversed(held))
+            elif held:
+                self.rejections.add(f"{key}:unsupported_spec", f"{len(held)} samples held")
 
     def _declare_alive(self, robot: str) -> None:
         if robot not in self.tokens:
@@ -480,6 +481,11 @@ class Learner:
             token.undeclare()
         if self.rejections.counts:
             log.warning("rejected samples: %s", self.rejections.snapshot())
+
+
+def same_learning(a: SONQLConfig, b: SONQLConfig) -> bool:
+    """Whether two specs learn the same: all but ε, which only the daemon acts on."""
+    return a.model_copy(update={"epsilon": b.epsilon}) == b
 
 
 def unsupported(settings: LearningSettings, device: str) -> str | None:

@@ -30,6 +30,7 @@ STRANGER = "stranger"  # a certificate from our CA, but a name no policy knows
 CONNECT_TIMEOUT_MS = 2000
 WEIGHTS = "sonql/r1/follow/yaw/weights"
 VELOCITY = "uris/r1/cmd/velocity"
+SPEC = "sonql/r1/follow/yaw/spec"
 
 pytestmark = [
     pytest.mark.timeout(120),
@@ -196,44 +197,59 @@ def test_only_the_learner_publishes_weights(sessions: dict[str, zenoh.Session]) 
         sub.undeclare()
 
 
-def test_only_the_daemon_commands_velocity(sessions: dict[str, zenoh.Session]) -> None:
+@pytest.mark.parametrize(
+    ("key", "owner", "reader"),
+    [
+        (VELOCITY, "daemon", "plant"),
+        ("sonql/r1/centre/action", "daemon", "plant"),  # the external behaviour's
+        ("sonql/r1/centre/observation", "plant", "daemon"),
+    ],
+)
+def test_only_its_owner_publishes_a_plant_key(
+    sessions: dict[str, zenoh.Session], key: str, owner: str, reader: str
+) -> None:
     inbox = Inbox()
-    sub = sessions["plant"].declare_subscriber(VELOCITY, inbox)
+    sub = sessions[reader].declare_subscriber(key, inbox)
     try:
         time.sleep(0.3)
-        for role in ("learner", "dashboard", "operator", STRANGER):
-            sessions[role].put(VELOCITY, f"forged by {role}".encode())
+        everyone = {"daemon", "learner", "plant", "dashboard", "operator", STRANGER}
+        for role in sorted(everyone - {owner, reader}):
+            sessions[role].put(key, f"forged by {role}".encode())
             sessions[role].put("uris/r1/**", f"wildcard by {role}".encode())
         time.sleep(0.3)
-        sessions["daemon"].put(VELOCITY, b"daemon cmd")
-        assert inbox.wait_for(b"daemon cmd")
+        sessions[owner].put(key, b"the owner's")
+        assert inbox.wait_for(b"the owner's")
         time.sleep(0.5)
-        assert inbox.items == [b"daemon cmd"]
+        assert inbox.items == [b"the owner's"]
     finally:
         sub.undeclare()
 
 
-def test_late_joiner_gets_only_the_learners_cached_weights(
-    sessions: dict[str, zenoh.Session],
+@pytest.mark.parametrize(
+    ("key", "owner", "reader"), [(WEIGHTS, "learner", "daemon"), (SPEC, "daemon", "learner")]
+)
+def test_late_joiner_gets_only_the_owners_cached_value(
+    sessions: dict[str, zenoh.Session], key: str, owner: str, reader: str
 ) -> None:
-    """The real weights path (advanced pub/sub, history from the publisher's cache) still
-    works under access control, and a forged cache (queryable + reply) is not served."""
+    """The real weights and spec paths (advanced pub/sub, history from the publisher's cache)
+    still work under access control, and a forged cache (queryable + reply) is not served."""
     cache = zenoh.ext.CacheConfig(max_samples=1)
+    forger = "plant"
     publishers = {
         role: zenoh.ext.declare_advanced_publisher(
-            sessions[role], WEIGHTS, cache=cache, publisher_detection=True
+            sessions[role], key, cache=cache, publisher_detection=True
         )
-        for role in ("plant", "learner")
+        for role in (forger, owner)
     }
     inbox = Inbox()
     sub = None
     try:
-        publishers["plant"].put(b"forged cache")
-        publishers["learner"].put(b"cached v7")
+        publishers[forger].put(b"forged cache")
+        publishers[owner].put(b"cached v7")
         time.sleep(0.3)
         sub = zenoh.ext.declare_advanced_subscriber(
-            sessions["daemon"],
-            "sonql/*/*/*/weights",
+            sessions[reader],
+            key.replace("r1/follow/yaw", "*/*/*"),
             inbox,
             history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
