@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from sonqld.bench import qlearning
+from sonqld_bench import qlearning
 
 
 def main() -> None:

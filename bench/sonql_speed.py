@@ -16,9 +16,9 @@ import time
 import numpy as np
 import torch
 
-from sonqld.bench.mountain_car import MOUNTAIN_CAR
 from sonqld.core import SampleDatabase, SONQLConfig
 from sonqld.core.sonql import SONQL
+from sonqld_bench.mountain_car import MOUNTAIN_CAR
 
 
 def filled_learner(

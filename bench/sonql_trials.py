@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from sonqld.bench.mountain_car import MOUNTAIN_CAR, train_sonql_parallel
 from sonqld.core import SONQLConfig
+from sonqld_bench.mountain_car import MOUNTAIN_CAR, train_sonql_parallel
 
 
 def main() -> None:

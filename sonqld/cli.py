@@ -145,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return run_demo(args)
     if args.command == "bench":
-        from sonqld.bench.run import run_mountain_car, table
+        from sonqld_bench.run import run_mountain_car, table
 
         trials = min(args.trials, 10) if args.quick else args.trials
         results = run_mountain_car(

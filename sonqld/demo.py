@@ -345,7 +345,7 @@ def evaluate_mountain_car(
 ) -> dict[str, dict[str, float]]:
     """The greedy policy's mean episode length over EVAL_EPISODES fresh random starts."""
     from plant_sim import mountain_car as mc
-    from sonqld.bench.evaluation import greedy_lengths
+    from sonqld_bench.evaluation import greedy_lengths
 
     ((dof, net),) = layers.items()
     p, v = mc.random_starts(np.random.default_rng([seed, 2]), EVAL_EPISODES)

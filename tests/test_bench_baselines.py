@@ -7,7 +7,7 @@ import pytest
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
-from sonqld.bench import evaluation, optimum, qlearning
+from sonqld_bench import evaluation, optimum, qlearning
 
 FIXED_10K = evaluation.fixed_starts(10_000)
 

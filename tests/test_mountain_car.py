@@ -9,10 +9,10 @@ from gymnasium.envs.classic_control.mountain_car import MountainCarEnv as GymMou
 from gymnasium.utils.env_checker import check_env
 
 from plant_sim import mountain_car as mc
-from sonqld.bench import mountain_car as bench
-from sonqld.bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
 from sonqld.core import q_values
 from sonqld.core.network import init_layers, select
+from sonqld_bench import mountain_car as bench
+from sonqld_bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
 
 
 def test_dynamics_match_gymnasium_step_for_step() -> None:

@@ -29,8 +29,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
-from sonqld.bench import evaluation
-from sonqld.bench.evaluation import Policy
+from sonqld_bench import evaluation
+from sonqld_bench.evaluation import Policy
 
 GRID_SIZES = (101, 201, 401, 801, 1601)
 """Node counts per axis of the value-iteration cascade, each warm-started from the last."""
@@ -535,7 +535,7 @@ def cross_check(
 
 
 def main() -> None:
-    """Print the optimum and its evidence (`python -m sonqld.bench.optimum`)."""
+    """Print the optimum and its evidence (`python -m sonqld_bench.optimum`)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check-starts", type=int, default=200)
     args = parser.parse_args()

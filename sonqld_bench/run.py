@@ -13,10 +13,10 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from sonqld.bench import mountain_car as bench
-from sonqld.bench.figures import plot_learning_curves
-from sonqld.bench.optimum import GRID_SIZES, compute_optimum
-from sonqld.bench.qlearning import run_qlearning
+from sonqld_bench import mountain_car as bench
+from sonqld_bench.figures import plot_learning_curves
+from sonqld_bench.optimum import GRID_SIZES, compute_optimum
+from sonqld_bench.qlearning import run_qlearning
 
 UPDATE_BUDGET = 8_000_000
 """Network updates per trial in the database ablation (the paper's Fig. 5 x-range)."""

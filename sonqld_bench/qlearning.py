@@ -19,8 +19,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
-from sonqld.bench import evaluation
-from sonqld.bench.evaluation import Policy
+from sonqld_bench import evaluation
+from sonqld_bench.evaluation import Policy
 
 POSITION_BINS = 180
 """Over the whole track [-1.2, 0.6]: 0.01 wide (the last ten bins are only ever the goal)."""
@@ -194,7 +194,7 @@ def run_qlearning(
 
 
 def main() -> None:
-    """Print the baseline's figures over several seeds (`python -m sonqld.bench.qlearning`)."""
+    """Print the baseline's figures over several seeds (`python -m sonqld_bench.qlearning`)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=10_000_000)

@@ -25,10 +25,10 @@ from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
 from schemas import Weights, encode
-from sonqld.bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
 from sonqld.core import SONQLConfig, epsilon_greedy, q_values
 from sonqld.core.network import select
 from sonqld.core.sonql import SONQL
+from sonqld_bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
 
 Progress = Callable[[int], None]
 """Called with the number of SONQL iterations just completed (for a progress bar)."""

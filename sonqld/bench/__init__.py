@@ -1,1 +1,0 @@
-"""Benchmarks of the SONQL core on the paper's mountain car."""
