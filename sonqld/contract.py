@@ -54,6 +54,8 @@ class DofSpec:
     reward_low: float = -1.0
     reward_high: float = 1.0
     action_unit: str = ""
+    safe_action: float = 0.0
+    """What the DOF does while the readings are stale (URIS: zero velocity)."""
 
     def __post_init__(self) -> None:
         n = len(self.state_names)
@@ -70,6 +72,11 @@ class DofSpec:
             raise ValueError("a DOF needs action_low < action_high and at least 2 actions")
         if not self.reward_low < self.reward_high:
             raise ValueError("a DOF needs reward_low < reward_high")
+        if not self.action_low <= self.safe_action <= self.action_high:
+            raise ValueError(
+                f"safe_action {self.safe_action} lies outside the action range "
+                f"[{self.action_low}, {self.action_high}]"
+            )
 
     def spaces(self) -> dict[str, Any]:
         """The `SONQLConfig` fields this spec sets (the rest are the stream's learning settings)."""

@@ -245,14 +245,15 @@ class Controller:
         )
 
     def stale(self, stamp: float, lateness: float, reason: str) -> Decision:
-        """No valid reading for too long: stop, forget the transition, say why."""
+        """No valid reading for too long: every DOF's safe action, forget the transition, say
+        why."""
         self.stale_reason = reason
         self.behaviour.forget()
         for slot in self.learnt.values():
             slot.state = slot.proposed = slot.executed = None
         tick = self.tick
         return Decision(
-            self._command(dict.fromkeys(self.behaviour.dofs, 0.0), stamp),
+            self._command({d: s.safe_action for d, s in self.behaviour.dofs.items()}, stamp),
             lambda: {
                 dof: self._telemetry(slot, tick, lateness, "stale_sensor", reason, stamp)
                 for dof, slot in self.learnt.items()

@@ -329,3 +329,47 @@ def test_a_learner_that_could_not_run_its_settings_is_refused_at_start(
         check=False,
     )
     assert done.returncode == 2 and says in done.stderr, done.stderr
+
+
+def test_stale_readings_give_each_dofs_safe_action() -> None:
+    from sonqld.control import Controller
+
+    task = {
+        "dofs": {
+            "heat": {
+                "state_names": ["temperature"],
+                "state_low": [0.0],
+                "state_high": [1.0],
+                "action_low": 0.2,
+                "action_high": 1.0,
+                "n_actions": 5,
+                "safe_action": 0.2,
+            }
+        }
+    }
+    cfg = AppConfig(robot="oven1", behavior="oven", kind="external", task=task)
+    ctl = Controller(cfg, cfg.behaviour())
+    command = ctl.stale(0.0, 0.0, "no readings").command
+    assert isinstance(command, Action) and command.actions == {"heat": 0.2}
+    task["dofs"]["heat"]["safe_action"] = 0.0  # outside [0.2, 1]: refused at start
+    with pytest.raises(ConfigError, match=r"safe_action 0\.0 lies outside"):
+        AppConfig(robot="oven1", behavior="oven", kind="external", task=task).behaviour()
+
+
+def test_the_mountain_car_over_zenoh_in_scaled_time_keeps_its_ticks(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    argv = [*SONQLD, "demo", "--plant", "mountain-car", "--time-scale", "20", "--ticks", "400"]
+    done = subprocess.run(
+        [*argv, "--seed", "0", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=WAIT_S,
+        check=False,
+        start_new_session=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["clock"] == "time scale 20" and summary["ticks"] >= 400
+    assert summary["realtime"]["reading_to_command"]["n"] >= 390
+    assert summary["weights_version"]["force"] >= 300  # the learner kept up (1 sweep a sample)
+    assert summary["realtime"]["stale_ticks"] <= 5

@@ -7,7 +7,7 @@ an `Observation` on `sonql/{robot}/{behavior}/observation` once per sample time 
 state to act in and the reward of the transition that ended there; an episode restart gives
 the state the last transition ended in as `end_states`) and executes each `Action` that comes
 back on `sonql/{robot}/{behavior}/action`. The daemon keeps the sample time (a stale
-observation stops the actions at zero, as for URIS) or, in lock-step, acts on each
+observation gives each DOF's `safe_action`, as URIS stops) or, in lock-step, acts on each
 observation. `examples/centre.py` is such a tool in 80 lines; docs/behaviours.md the guide.
 """
 
@@ -34,6 +34,7 @@ class ExternalDof(Strict):
     reward_low: float = -1.0
     reward_high: float = 1.0
     action_unit: str = ""
+    safe_action: float = Field(0.0, description="what the DOF does while observations are stale")
 
     def spec(self) -> DofSpec:
         return DofSpec(**self.model_dump())
