@@ -58,6 +58,16 @@ def test_the_daemon_and_its_behaviours_load_no_simulator_torch_or_gymnasium() ->
     assert not loaded & set(HEAVY), loaded & set(HEAVY)
 
 
+def test_the_learner_loads_no_plant_simulator_or_dashboard() -> None:
+    code = "import json, sys, sonqld.learner; print(json.dumps(sorted(sys.modules)))"
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    loaded = {m.split(".")[0] for m in json.loads(done.stdout)}
+    assert "torch" in loaded
+    assert not loaded & {"plant_sim", "gymnasium", "rerun", "matplotlib", "rich", "sonqld_bench"}
+
+
 def test_sonqlds_behaviours_are_entry_points() -> None:
     assert {"target_following", "external"} <= set(available())
     assert find("external") is External
