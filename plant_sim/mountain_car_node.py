@@ -22,6 +22,7 @@ import contextlib
 import logging
 import os
 import signal
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -39,6 +40,8 @@ from schemas import (
     encode,
     validate_name,
 )
+from sonqld.bus import detected_publisher
+from sonqld.identity import Follower, feed, source_of, watch
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify
 
@@ -48,6 +51,8 @@ DOF = "force"
 SAMPLE_TIME = 0.1
 """Simulated s per step: the car has no clock of its own; this one sets the daemon's tick."""
 RESEND_S = 1.0
+COMMAND_SILENCE_S = 1.0
+"""Wall s a token-less commander must be silent before another may take over."""
 
 
 class MountainCarPlant:
@@ -128,7 +133,13 @@ async def serve(
     stop = asyncio.Event()
     action_key = behaviour_key(robot, behavior, BehaviourTopic.ACTION)
 
-    def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread
+    commander = Follower(need_token=False, silence=COMMAND_SILENCE_S)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        """Zenoh's thread: only the followed daemon's valid actions reach the loop."""
+        if not commander.admit(source_of(sample), time.monotonic())[0]:
+            rejections.add(f"{action_key}:foreign_source")
+            return
         try:
             action = decode(action_key, sample.payload.to_bytes(), Action)
         except DecodeError as exc:
@@ -144,7 +155,10 @@ async def serve(
             log.warning("SCHED_FIFO refused (%s): normal scheduling", exc)
     session = zenoh.open(conf)
     try:
-        out = session.declare_publisher(behaviour_key(robot, behavior, BehaviourTopic.OBSERVATION))
+        out = detected_publisher(
+            session, behaviour_key(robot, behavior, BehaviourTopic.OBSERVATION)
+        )
+        watcher = watch(session, action_key, feed(commander))
         sub = session.declare_subscriber(action_key, on_sample)
         token = session.liveliness().declare_token(alive_key(robot, "plant"))
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -165,6 +179,7 @@ async def serve(
         notify(stopping=True)
         token.undeclare()
         sub.undeclare()
+        watcher.undeclare()
         log.info("mountain car %s down after %d episodes", robot, len(plant.episodes))
     finally:
         session.close()

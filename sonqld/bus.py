@@ -111,6 +111,21 @@ def latest_subscriber(
     )
 
 
+def detected_publisher(session: zenoh.Session, key: str) -> zenoh.ext.AdvancedPublisher:
+    """A publisher that holds a liveliness token while it lives (`sonqld.identity`): its
+    subscribers listen to it alone and know when it is gone (sensors, commands). Miss
+    detection numbers its samples, which is what puts its entity id in their source info
+    (without it Zenoh sends none, and the token names no entity)."""
+    return zenoh.ext.declare_advanced_publisher(
+        session,
+        key,
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(
+            heartbeat=None, sporadic_heartbeat=None
+        ),
+        publisher_detection=True,
+    )
+
+
 def stream_publisher(session: zenoh.Session, key: str) -> zenoh.ext.AdvancedPublisher:
     """A publisher of sequence-numbered samples, cached so that missed ones can be recovered."""
     return zenoh.ext.declare_advanced_publisher(

@@ -36,8 +36,18 @@ from sonqld.core.config import SONQLConfig
 from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 
 AVERAGE_WINDOW = 20
+MAX_TELEMETRY_REASONS = 60
+"""Rejection reasons a telemetry message lists (its map holds at most 64); more are pooled."""
 MAX_WEIGHT = 1e6
 """Largest |weight| accepted: beyond it float32 Q values overflow to inf and argmax is noise."""
+
+
+def capped(counts: Counter[str]) -> dict[str, int]:
+    """`counts` with at most MAX_TELEMETRY_REASONS entries: the rarest pooled in one."""
+    if len(counts) <= MAX_TELEMETRY_REASONS:
+        return dict(counts)
+    top = counts.most_common(MAX_TELEMETRY_REASONS - 1)
+    return dict(top) | {"other:overflow": counts.total() - sum(n for _, n in top)}
 
 
 class WeightsRejected(ValueError):
@@ -111,8 +121,17 @@ class Decision:
 class Controller:
     """All behaviours of one robot for one tick at a time; see the module docstring."""
 
-    def __init__(self, cfg: AppConfig, behaviour: Behaviour, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: AppConfig,
+        behaviour: Behaviour,
+        seed: int | None = None,
+        refused: Callable[[], dict[str, int]] = dict,
+    ) -> None:
+        """`refused`: the counts of what the caller rejected before this saw it (they go out
+        with this controller's own in every telemetry message)."""
         self.cfg = cfg
+        self._refused = refused
         self.behaviour = behaviour
         self.rng = np.random.default_rng(cfg.daemon.seed if seed is None else seed)
         self.learnt: dict[str, _Learnt] = {}
@@ -151,13 +170,18 @@ class Controller:
         slot.layers, slot.version, slot.floor, slot.weights_stamp = layers, version, version, stamp
         return True
 
+    def rejection_counts(self) -> dict[str, int]:
+        """Everything refused so far, by `key:reason`: this controller's and the caller's."""
+        return capped(self.rejections + Counter(self._refused()))
+
     def set_learner_alive(self, alive: bool) -> None:
-        """A learner's token came or went; when it goes, keep the last weights, but take the
-        next learner's versions whatever they are."""
+        """Whether a learner's token is up (telemetry says so; the weights stay)."""
         self.learner_alive = alive
-        if not alive:
-            for slot in self.learnt.values():
-                slot.floor = 0
+
+    def new_learner(self, dof: str) -> None:
+        """The weights of `dof` now come from another learner: keep the last ones, but take
+        its versions whatever they are (a restored learner continues its own)."""
+        self.learnt[dof].floor = 0
 
     # -- settings ------------------------------------------------------------------------
 
@@ -327,6 +351,6 @@ class Controller:
             lateness=lateness,
             mode=mode,
             reason=reason,
-            rejections=dict(self.rejections),
+            rejections=self.rejection_counts(),
             learner_alive=self.learner_alive,
         )

@@ -65,6 +65,7 @@ from sonqld.clock import TickClock
 from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, WeightsRejected, check_weights
 from sonqld.core import Layers
+from sonqld.identity import Follower, feed, source_of, watch
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
 
@@ -200,9 +201,10 @@ class Daemon:
     ) -> None:
         self.cfg = cfg
         self.loop = asyncio.get_running_loop()
-        self.ctl = Controller(cfg, behaviour)
+        self.rejections = Rejections(log)
+        """What the daemon refused before the controller saw it (any thread)."""
+        self.ctl = Controller(cfg, behaviour, refused=self.rejections.snapshot)
         self.metrics = metrics
-        self.rejections = Rejections(log, self.ctl.rejections)
         self.reload = reload
         """Re-reads the config file (SIGHUP); None when there is no file."""
         self.last_reload = ""
@@ -212,13 +214,15 @@ class Daemon:
         self.stale_since: float | None = None
         self.last_valid = 0.0
         """Arrival of the last reading a tick used."""
+        self._plant_source: str | None = None
+        """The source of the readings sensed (a new one counts its `seq` afresh)."""
         self.published: dict[str, float] = {}
         """Per DOF: when the weights swapped in since the last tick were published."""
         self._watchdog_ping = watchdog_interval()
         self._last_ping = 0.0
         robot = cfg.robot
         self.streams = {d: StreamId(robot, cfg.behavior, d) for d in self.ctl.learnt}
-        self._cmd = session.declare_publisher(behaviour.command_key)
+        self._cmd = bus.detected_publisher(session, behaviour.command_key)
         self._specs = {
             d: bus.latest_publisher(session, stream_key(s, StreamTopic.SPEC))
             for d, s in self.streams.items()
@@ -239,11 +243,18 @@ class Daemon:
         self._declared: list[Any] = []
         """Zenoh entities to undeclare on close."""
         readings = behaviour.reading_key
+        stale = cfg.daemon.stale_after * self.sample_period
+        self.plant = Follower(need_token=False, silence=stale)
+        """The plant the readings come from: another is heard only once it has gone."""
+        self.learners = {d: Follower(need_token=True) for d in self.streams}
+        """Per DOF, the learner whose weights are used: another only once it has gone."""
+        self._declared.append(watch(session, readings, feed(self.plant)))
         self._declared.append(
             session.declare_subscriber(readings, self._reading_callback(readings, behaviour))
         )
         for d, s in self.streams.items():
             key = stream_key(s, StreamTopic.WEIGHTS)
+            self._declared.append(watch(session, key, feed(self.learners[d])))
             self._declared.append(bus.latest_subscriber(session, key, self._weights_callback(d)))
         self._declared.append(
             session.liveliness().declare_subscriber(
@@ -262,13 +273,17 @@ class Daemon:
         topic = self.ctl.reading_topic
 
         def callback(sample: zenoh.Sample) -> None:
+            """Zenoh's thread: another source than the followed plant's costs one look-up,
+            and nothing reaches the loop but the followed plant's valid readings."""
             arrival = time.monotonic()
-            info = sample.source_info
-            source = str(info.source_id) if info is not None and info.source_id else ""
+            source = source_of(sample)
+            if not self.plant.admit(source, arrival)[0]:
+                self.rejections.add(f"{topic}:foreign_source")
+                return
             try:
                 reading = decode(key, sample.payload.to_bytes(), reading_type)
             except DecodeError as exc:
-                self._threadsafe(self._reject, f"{topic}:{exc.reason}")
+                self.rejections.add(f"{topic}:{exc.reason}", exc.detail)
                 return
             self.driver.arrived(reading, arrival, source)
 
@@ -279,15 +294,20 @@ class Daemon:
         config = self.ctl.learnt[dof].config
 
         def callback(sample: zenoh.Sample) -> None:
+            """Zenoh's thread: only the followed learner's weights are decoded and checked."""
             age = bus.stamp_age(sample)
+            admitted, new = self.learners[dof].admit(source_of(sample), time.monotonic())
+            if not admitted:
+                self.rejections.add(f"weights/{dof}:foreign_source")
+                return
             try:
                 msg = decode(key, sample.payload.to_bytes(), Weights)
                 layers = check_weights(msg, config)
             except (DecodeError, WeightsRejected) as exc:
-                self._threadsafe(self._reject, f"weights/{dof}:{exc.reason}")
+                self.rejections.add(f"weights/{dof}:{exc.reason}", str(exc))
                 return
             published = time.monotonic() - (age or 0.0)
-            self._threadsafe(self.on_weights, dof, layers, msg.version, msg.stamp, published)
+            self._threadsafe(self.on_weights, dof, layers, msg.version, msg.stamp, published, new)
 
         return callback
 
@@ -300,9 +320,6 @@ class Daemon:
 
     # -- the loop's thread ----------------------------------------------------------------
 
-    def _reject(self, reason: str) -> None:
-        self.rejections.add(reason)
-
     def _set_learner_alive(self, alive: bool) -> None:
         if alive != self.ctl.learner_alive:
             log.info("learner %s", "up" if alive else "gone: keeping the last good weights")
@@ -314,7 +331,7 @@ class Daemon:
         try:
             req = admin.request(query)
         except DecodeError as exc:
-            self._threadsafe(self._reject, f"{key}:{exc.reason}")
+            self.rejections.add(f"{key}:{exc.reason}", exc.detail)
             query.reply_err(str(exc).encode())
             return
         if req.command not in ("status", "epsilon"):
@@ -358,7 +375,7 @@ class Daemon:
             "learner_alive": self.ctl.learner_alive,
             "stale": self.stale_since is not None,
             "samples_published": slot.seq,
-            "rejections": self.rejections.summary(),
+            "rejections": ", ".join(f"{k}={v}" for k, v in self.ctl.rejection_counts().items()),
             "last_reload": self.last_reload,
         }
 
@@ -384,8 +401,17 @@ class Daemon:
         notify(ready=True, status=f"reloaded: {self.last_reload}")
 
     def on_weights(
-        self, dof: str, layers: Layers, version: int, stamp: float, published: float
+        self,
+        dof: str,
+        layers: Layers,
+        version: int,
+        stamp: float,
+        published: float,
+        new_learner: bool = False,
     ) -> None:
+        if new_learner:
+            log.info("%s: following a new learner (its versions count afresh)", dof)
+            self.ctl.new_learner(dof)
         if not self.ctl.install_weights(dof, layers, version, stamp):
             return
         self.published.setdefault(dof, published)
@@ -393,12 +419,13 @@ class Daemon:
 
     # -- the tick, in two halves (the driver runs them) -------------------------------------
 
-    def sense(self, reading: Any, arrival: float) -> dict[str, LearningSample] | None:
+    def sense(self, reading: Any, arrival: float, source: str) -> dict[str, LearningSample] | None:
         """Phases 1-2 on a new, valid reading: its samples; None if it is not one."""
-        if self.stale_since is not None:
-            self.ctl.plant_restarted()  # the plant was gone: a restarted one counts from 0 again
+        if self.stale_since is not None or source != self._plant_source:
+            self.ctl.plant_restarted()  # another (or a restarted) plant counts from 0 again
+            self._plant_source = source
         elif reading.seq < self.ctl.last_seq:
-            self._reject(f"{self.ctl.reading_topic}:replayed")
+            self.rejections.add(f"{self.ctl.reading_topic}:replayed")
             return None
         if not self.ctl.accept(reading):
             return None
@@ -532,10 +559,10 @@ class ClockedDriver:
         """Tick on `latest`; lateness from its arrival, or from when the wait began if later.
         The command goes first: the samples are not on the latency path."""
         self._used = latest
-        reading, arrival, _ = latest
+        reading, arrival, source = latest
         self.d.metrics.tick(start, start - max(arrival, waited_from))
         self.clock.follow(arrival)
-        samples = self.d.sense(reading, arrival)
+        samples = self.d.sense(reading, arrival, source)
         if samples is None:
             return
         self.d.act(arrival)
@@ -559,13 +586,13 @@ class LockStepDriver:
 
     def arrived(self, reading: Any, arrival: float, source: str) -> None:
         """Zenoh's thread: every reading goes to the loop, in order."""
-        self.d._threadsafe(self._on_reading, reading, arrival)
+        self.d._threadsafe(self._on_reading, reading, arrival, source)
 
-    def _on_reading(self, reading: Any, arrival: float) -> None:
+    def _on_reading(self, reading: Any, arrival: float, source: str) -> None:
         if self._pending is not None:
             return
         start = time.monotonic()
-        samples = self.d.sense(reading, arrival)
+        samples = self.d.sense(reading, arrival, source)
         if samples is None:
             return
         self.d.publish(samples)

@@ -56,10 +56,11 @@ from schemas import (
     stream_key,
     stream_pattern,
 )
-from sonqld import admin, bus
+from sonqld import admin, bus, identity
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
 from sonqld.core import LearningSettings, SONQLConfig
+from sonqld.identity import Follower, source_of
 from sonqld.learning import StreamLearner, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
@@ -108,6 +109,8 @@ class Learner:
     """Per samples key, the config its daemon last published."""
     waiting: dict[str, deque[tuple[str, LearningSample]]] = field(default_factory=dict)
     """Samples of a stream whose spec has not come yet, (source, sample), oldest first."""
+    daemons: dict[str, Follower] = field(default_factory=dict)
+    """Per samples and per spec key, the daemon listened to (`sonqld.identity`)."""
     wake: threading.Event = field(default_factory=threading.Event)
     streams: dict[str, _Stream] = field(default_factory=dict)
     rejections: Rejections = field(default_factory=lambda: Rejections(log))
@@ -129,11 +132,26 @@ class Learner:
             StreamTopic.SAMPLES, robot=c.robot, behavior=c.behavior
         )
 
+    def daemon(self, key: str) -> Follower:
+        """The follower of the daemon that feeds `key` (samples or spec: one per key)."""
+        follower = self.daemons.get(key)
+        if follower is None:  # setdefault: Zenoh's threads and the main one may race here
+            follower = self.daemons.setdefault(key, Follower(need_token=True))
+        return follower
+
+    def on_token(self, key: str, source: str, alive: bool) -> None:
+        """Zenoh's thread: a daemon's samples or spec publisher appeared or went."""
+        follower = self.daemon(key)
+        (follower.up if alive else follower.gone)(source)
+
     def on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: decode and queue (deque appends are atomic)."""
+        """Zenoh's thread: the followed daemon's samples are decoded and queued (deque
+        appends are atomic); another's cost a look-up."""
         key = str(sample.key_expr)
-        info = sample.source_info
-        source = str(info.source_id) if info is not None and info.source_id is not None else ""
+        source = source_of(sample)
+        if not self.daemon(key).admit(source, time.monotonic())[0]:
+            self.rejections.add(f"{key}:foreign_source")
+            return
         try:
             self.inbox.append((key, source, decode(key, sample.payload.to_bytes(), LearningSample)))
         except DecodeError as exc:
@@ -147,6 +165,9 @@ class Learner:
     def on_spec(self, sample: zenoh.Sample) -> None:
         """Zenoh's thread: decode a daemon's stream spec and queue it."""
         key = str(sample.key_expr)
+        if not self.daemon(key).admit(source_of(sample), time.monotonic())[0]:
+            self.rejections.add(f"{key}:foreign_source")
+            return
         try:
             spec = decode(key, sample.payload.to_bytes(), StreamSpec)
             config = SONQLConfig.model_validate(spec.sonql)
@@ -255,7 +276,7 @@ class Learner:
                 else:
                     self.rejections.add(f"{key}:unsupported_spec", f"seq {sample.seq}")
                 continue
-            why = s.learner.take(sample, source, time.monotonic())
+            why = s.learner.take(sample, source)
             if why is not None:
                 self.rejections.add(f"{key}:{why}", f"seq {sample.seq}")
                 continue
@@ -328,7 +349,7 @@ class Learner:
                 log.error("checkpoint %s: stream %s cannot run here: dropped", loaded.path, key)
                 continue
             try:
-                s.learner.restore(loaded.payload, f"s{i}/", time.monotonic())
+                s.learner.restore(loaded.payload, f"s{i}/")
             except (KeyError, ValueError, RuntimeError, TypeError) as exc:
                 log.error(
                     "checkpoint %s: stream %s does not fit this config (%s): from scratch",
@@ -348,6 +369,8 @@ class Learner:
                 )
                 continue
             ln = s.learner
+            if ln.source:  # its daemon's history resumes the stream, not whoever speaks first
+                self.daemons[key] = Follower(need_token=True, followed=ln.source)
             log.info(
                 "restored %s from %s: %d samples received, db %d, weights v%d, next seq %s",
                 key,
@@ -544,6 +567,10 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         signal.signal(sig, on_signal)
     try:
         learner.restore()
+        tokens = [
+            identity.watch(session, pattern, learner.on_token)
+            for pattern in (learner.pattern(), learner.spec_pattern())
+        ]
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             learner.pattern(),
@@ -578,6 +605,8 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         queryable.undeclare()
         specs.undeclare()
         miss.undeclare()
+        for watcher in tokens:
+            watcher.undeclare()
         sub.undeclare()
         learner.close()
     finally:

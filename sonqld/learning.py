@@ -22,10 +22,6 @@ from sonqld.core.network import select
 from sonqld.core.returns import NStepFolder, Transition
 from sonqld.core.sonql import SONQL
 
-SOURCE_HANDOVER_S = 2.0
-"""Wall seconds a stream's publisher must have been silent before another one may take over
-(a restarted daemon is a new Zenoh source whose `seq` starts again at 0)."""
-
 
 def stream_seed(base: int, key: str) -> int:
     """A seed per stream that does not depend on the order streams are first heard."""
@@ -46,34 +42,34 @@ class StreamLearner:
         self.td_loss: float | None = None
         self.source: str | None = None
         """The publisher (Zenoh source id) `next_seq` counts for; None before the first sample."""
-        self.heard: float | None = None
-        """When that source was last heard (monotonic s); None if not in this process."""
 
     def add(self, sample: LearningSample) -> bool:
-        """Store one sample; False (ignored) if its state has the wrong length or is a repeat."""
+        """Store one sample; False (ignored) if `take` refused it."""
         return self.take(sample) is None
 
-    def take(self, sample: LearningSample, source: str = "", now: float = 0.0) -> str | None:
-        """Store `sample` from `source` at monotonic time `now`; None, or why it was dropped.
+    def take(self, sample: LearningSample, source: str = "") -> str | None:
+        """Store `sample` from `source`; None, or why it was dropped.
 
         Sequence numbers count per source: a repeat or an older one is `replayed` (history
-        re-delivers what a checkpoint already holds), a gap adds to `missed`. Another source
-        takes over only once the current one has been silent for SOURCE_HANDOVER_S
-        (`foreign_source` before that); its numbers then start a new count. With n-step
+        re-delivers what a checkpoint already holds), a gap adds to `missed`. Which source
+        may feed the stream is the caller's to decide (`sonqld.identity.Follower`): another
+        one starts a new count (a restarted daemon's `seq` starts again at 0). Values beyond
+        the stream's ranges (`SONQLConfig.out_of_range`) are `out_of_range`. With n-step
         returns the sample is folded with the ones before it (`returns`); a gap or a new
         source ends the fold.
         """
-        if len(sample.state) != self.sonql.config.state_dim:
+        config = self.sonql.config
+        if len(sample.state) != config.state_dim:
             return "state_size"
+        bad = config.out_of_range(sample.state, sample.action, sample.reward, sample.next_state)
+        if bad is not None:
+            return "out_of_range"
         folded: list[Transition] = []
         if source != self.source:
-            if self.heard is not None and now - self.heard < SOURCE_HANDOVER_S:
-                return "foreign_source"
             self.source, self.next_seq = source, None
             folded += self.folder.flush()
         if self.next_seq is not None and sample.seq < self.next_seq:
             return "replayed"
-        self.heard = now
         if self.next_seq is not None and sample.seq > self.next_seq:
             self.missed += sample.seq - self.next_seq
             folded += self.folder.flush()
@@ -158,12 +154,9 @@ class StreamLearner:
         }
         return out
 
-    def restore(self, payload: dict[str, Any], prefix: str, now: float) -> None:
-        """Load a `snapshot` into this freshly built learner (before any sweep).
-
-        The checkpointed publisher counts as heard at `now`, so its history, not whoever else
-        happens to publish first, resumes the stream.
-        """
+    def restore(self, payload: dict[str, Any], prefix: str) -> None:
+        """Load a `snapshot` into this freshly built learner (before any sweep); the caller
+        follows the checkpointed publisher (`source`) first, so its history resumes the stream."""
         q, db = self.sonql, self.sonql.db
         meta = payload[f"{prefix}meta"]
         for name in SampleDatabase.ARRAYS:
@@ -184,7 +177,6 @@ class StreamLearner:
         q.rng.bit_generator.state = meta["rng"]
         self.received, self.missed = int(meta["received"]), int(meta["missed"])
         self.next_seq, self.source = meta["next_seq"], meta["source"]
-        self.heard = now if self.source is not None else None
         self.stamp, self.version, self.td_loss = (
             meta["stamp"],
             int(meta["version"]),

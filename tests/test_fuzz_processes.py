@@ -1,9 +1,12 @@
 """Fuzz every key the processes subscribe to, with the processes running for real.
 
 Daemon, learner and plant run at 20× on loopback; the hub sends every kind of bad payload
-(tests/fuzzing.py) on each key while the loop runs. Nothing may crash or stall, each rejection
-must be counted per key and reason and visible (daemon telemetry, learner status, plant log),
-bad weights must never reach the control loop, and commands stay within the limits.
+(tests/fuzzing.py) on each key while the loop runs. The hub is nobody the processes follow
+(`sonqld.identity`): its messages are refused before they are decoded, and counted as
+`foreign_source`. Nothing may crash or stall, each rejection must be counted per key and
+reason and visible (daemon telemetry, learner status, plant log), bad weights must never
+reach the control loop, and commands stay within the limits. What the followed peers
+themselves send wrong: tests/test_fuzz_insiders.py.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import zenoh
 from fuzzing import BIG_VERSION, payloads
 from procs import ROBOT, Rig, wait_for
 
-from schemas import PlantTopic, plant_key
+from schemas import DECODE_REASONS, PlantTopic, plant_key
 from sonqld import admin
 
 
@@ -52,10 +55,10 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
     t = seen.last("telemetry")
     assert t.tick > ticks + 30, "the control loop stalled"
     rejected = t.rejections
-    for reason in ("not_msgpack", "too_large", "wrong_schema", "version", "invalid", "non_finite"):
-        assert f"sensors:{reason}" in rejected, rejected
-        assert f"weights/yaw:{reason}" in rejected, rejected
-    assert "weights/yaw:shape" in rejected and "weights/yaw:too_large" in rejected
+    # The hub is nobody the processes follow: its payloads are refused before decoding.
+    assert rejected["sensors:foreign_source"] > 20 and rejected["weights/yaw:foreign_source"] > 20
+    decoded = [r for r in rejected if r.split(":")[-1] in DECODE_REASONS]
+    assert not [r for r in decoded if r.startswith(("sensors:", "weights/"))], rejected
     with seen.lock:
         versions = {t.weights_version for _, t in seen.telemetry}
         commands = [c for _, c in seen.commands if c.source == rig.cfg.behavior]  # the daemon's
@@ -65,24 +68,12 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
         assert all(abs(v) <= limits[d] for d, v in c.setpoints.items()), c
     (learner,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
     text = str(learner.status["rejections"])
-    for reason in (
-        "not_msgpack",
-        "too_large",
-        "wrong_schema",
-        "version",
-        "invalid",
-        "non_finite",
-        "foreign_source",
-    ):
-        assert f"samples:{reason}" in text, text
-    for reason in ("not_msgpack", "too_large", "wrong_schema", "version", "invalid", "non_finite"):
-        assert f"spec:{reason}" in text, text  # the learner's subscription to the daemon's spec
+    assert "samples:foreign_source" in text and "spec:foreign_source" in text, text
     assert "spec_changed" not in text, text  # no fuzzed spec restarted the stream
     assert "admin/status:" in text or "admin/status:" in str(rejected)
     plant_log = rig.log("plant")
     cmd_key = plant_key(ROBOT, PlantTopic.VELOCITY_COMMAND)
-    for reason in ("not_msgpack", "too_large", "invalid"):
-        assert f"rejected {cmd_key}:{reason}" in plant_log
+    assert f"rejected {cmd_key}:foreign_source" in plant_log
     # Logged once per reason (then rate-limited summaries), not once per message.
-    assert plant_log.count(f"rejected {cmd_key}:not_msgpack") <= 2
+    assert plant_log.count(f"rejected {cmd_key}:foreign_source") <= 2
     assert isinstance(zenoh.KeyExpr(cmd_key), zenoh.KeyExpr)

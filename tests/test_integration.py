@@ -208,7 +208,7 @@ def test_late_daemon_gets_weights_at_once_keeps_acting_alone_and_stops_when_blin
     sample = LearningSample(
         seq=0, stamp=0.3, state=[0.1, 0.0], action=0.0, reward=1.0, next_state=[0.1, 0.0]
     )
-    samples = session.declare_publisher(stream_key(STREAM, StreamTopic.SAMPLES))
+    samples = bus.stream_publisher(session, stream_key(STREAM, StreamTopic.SAMPLES))  # a daemon's
     wait_for(lambda: (samples.put(encode(sample)), bool(versions))[1], "weights v1", 15.0)
 
     spawn(stack, [*sonqld, "run", "--config", str(config_file)], tmp_path / "d.log")

@@ -97,7 +97,7 @@ def test_snapshot_restores_bit_for_bit_and_learning_goes_on_identically(tmp_path
 
     a = learner()
     for i in range(300):
-        a.take(sample(i, -0.9 + 0.006 * i), source="pub-a", now=float(i))
+        a.take(sample(i, -0.9 + 0.006 * i), source="pub-a")
         a.sweep()
     a.weights()
     store = CheckpointStore(tmp_path, keep=2)
@@ -105,28 +105,30 @@ def test_snapshot_restores_bit_for_bit_and_learning_goes_on_identically(tmp_path
     loaded = store.load_latest()
     assert loaded is not None
     b = learner()
-    b.restore(loaded.payload, "s0/", now=300.0)
+    b.restore(loaded.payload, "s0/")
     assert _digest(b.snapshot("s0/")) == _digest(a.snapshot("s0/"))
     for ln in (a, b):  # the random order of the sequential sweep continues too
-        ln.take(sample(300, 0.5), source="pub-a", now=300.0)
+        ln.take(sample(300, 0.5), source="pub-a")
         ln.sweep()
     assert _digest(b.snapshot("s0/")) == _digest(a.snapshot("s0/"))
     assert b.weights().version == a.weights().version == 2
     c = learner()
-    c.restore(loaded.payload, "s0/", now=1000.0)
-    assert c.take(sample(400), "intruder", 1000.5) == "foreign_source"  # the checkpoint's first
-    assert c.take(sample(300), "pub-a", 1000.6) is None
+    c.restore(loaded.payload, "s0/")
+    assert c.source == "pub-a" and c.take(sample(299), "pub-a") == "replayed"
 
 
-def test_sources_dedupe_by_seq_and_hand_over_only_when_silent() -> None:
+def test_seq_counts_per_source_and_values_beyond_the_ranges_are_refused() -> None:
     ln = learner()
-    assert ln.take(sample(5), "a", 0.0) is None
-    assert ln.take(sample(5), "a", 0.1) == "replayed"
-    assert ln.take(sample(0), "b", 0.5) == "foreign_source"  # a is still talking
-    assert ln.take(sample(6), "a", 1.0) is None
-    assert ln.take(sample(0), "b", 4.0) is None  # a silent for 3 s: b (a restarted daemon)
-    assert ln.take(sample(1), "b", 4.1) is None
-    assert (ln.received, ln.missed) == (4, 0)
+    assert ln.take(sample(5), "a") is None
+    assert ln.take(sample(5), "a") == "replayed"
+    assert ln.take(sample(8), "a") is None and ln.missed == 2
+    assert ln.take(sample(0), "b") is None  # another daemon (the caller let it): a new count
+    assert ln.take(sample(1), "b") is None
+    assert (ln.received, ln.missed) == (4, 2)
+    absurd = sample(2).model_copy(update={"state": [1e30, 0.0]})
+    assert ln.take(absurd, "b") == "out_of_range"
+    assert ln.take(sample(2).model_copy(update={"reward": 1.5}), "b") == "out_of_range"
+    assert ln.take(sample(2).model_copy(update={"reward": 1.05}), "b") is None  # the margin
 
 
 def test_k_sweeps_per_sample_publish_at_once_then_per_period_and_the_last_samples_go_out(

@@ -162,7 +162,7 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     cfg = sonql_config("yaw", n_step=3, density=1e-3)
     a = StreamLearner(cfg, seed=3)
     for i in range(4):
-        a.take(sample(i, 0.1 * i, 0.1 * (i + 1)), source="pub", now=float(i))
+        a.take(sample(i, 0.1 * i, 0.1 * (i + 1)), source="pub")
     pending = list(a.folder.pending)
     assert len(pending) == 2
     store = CheckpointStore(tmp_path, keep=1)
@@ -170,14 +170,14 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     loaded = store.load_latest()
     assert loaded is not None
     b = StreamLearner(cfg, seed=3)
-    b.restore(loaded.payload, "s0/", now=4.0)
+    b.restore(loaded.payload, "s0/")
     assert list(b.folder.pending) == pending
     for ln in (a, b):
-        ln.take(sample(4, 0.4, 0.5), source="pub", now=4.0)
+        ln.take(sample(4, 0.4, 0.5), source="pub")
         ln.sweep()
     for name in ("state", "reward", "next_state", "steps", "valid"):
         np.testing.assert_array_equal(getattr(b.sonql.db, name), getattr(a.sonql.db, name))
     np.testing.assert_array_equal(b.sonql.weights[0].numpy(), a.sonql.weights[0].numpy())
     shorter = StreamLearner(sonql_config("yaw", n_step=2, density=1e-3), seed=3)
-    shorter.restore(loaded.payload, "s0/", now=5.0)
+    shorter.restore(loaded.payload, "s0/")
     assert list(shorter.folder.pending) == pending[-1:]  # the newest n - 1 of them

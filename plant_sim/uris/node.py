@@ -26,6 +26,7 @@ import contextlib
 import logging
 import os
 import signal
+import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -49,10 +50,16 @@ from schemas import (
     plant_key,
     validate_name,
 )
+from sonqld.bus import detected_publisher
+from sonqld.identity import Follower, feed, source_of, watch
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
 
 log = logging.getLogger("plant_sim.uris")
+
+COMMAND_SILENCE_S = 1.0
+"""Wall s a token-less commander must be silent before another may take over (a daemon's
+commands hold a token: its successor takes over as soon as it is gone)."""
 
 
 def sensor_reading(obs: Observation) -> SensorReading:
@@ -222,12 +229,14 @@ async def serve(
     validate_name(robot, "robot")
     sim = UrisSim(cfg)
     sim.reset(seed)
-    rejected: Counter[str] = Counter()
+    rejected: Counter[str] = Counter()  # touched on Zenoh's thread and the loop's: see reject
     rejections = Rejections(log)  # per "key:reason", rate-limited log; `rejected` per reason
+    count = threading.Lock()
     cmd_key = plant_key(robot, PlantTopic.VELOCITY_COMMAND)
 
     def reject(reason: str, detail: str = "") -> None:
-        rejected[reason] += 1
+        with count:
+            rejected[reason] += 1
         rejections.add(f"{cmd_key}:{reason}", detail)
 
     loop = asyncio.get_running_loop()
@@ -238,7 +247,7 @@ async def serve(
             log.warning("SCHED_FIFO refused (%s): normal scheduling", exc)
     session = zenoh.open(conf)
     try:
-        sensors = session.declare_publisher(plant_key(robot, PlantTopic.SENSORS))
+        sensors = detected_publisher(session, plant_key(robot, PlantTopic.SENSORS))
         truth = session.declare_publisher(plant_key(robot, PlantTopic.GROUND_TRUTH))
 
         ping_every = watchdog_interval()  # under systemd: WatchdogSec / 2
@@ -255,17 +264,22 @@ async def serve(
 
         runner = PlantRunner(sim, publish, time_scale=time_scale, reject=reject, spin=spin)
 
-        def on_payload(payload: bytes) -> None:
+        commander = Follower(need_token=False, silence=COMMAND_SILENCE_S)
+        watcher = watch(session, cmd_key, feed(commander))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            """Zenoh's thread: only the followed daemon's valid commands reach the loop, so a
+            flood costs the loop nothing."""
+            if not commander.admit(source_of(sample), time.monotonic())[0]:
+                reject("foreign_source")
+                return
             try:
-                cmd = decode(cmd_key, payload, VelocityCommand)
+                cmd = decode(cmd_key, sample.payload.to_bytes(), VelocityCommand)
             except DecodeError as exc:
                 reject(exc.reason, exc.detail)
                 return
-            runner.submit(cmd)
-
-        def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: hand over to the loop
             with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
-                loop.call_soon_threadsafe(on_payload, sample.payload.to_bytes())
+                loop.call_soon_threadsafe(runner.submit, cmd)
 
         subscriber = session.declare_subscriber(cmd_key, on_sample)
         token = session.liveliness().declare_token(alive_key(robot, "plant"))
@@ -282,6 +296,7 @@ async def serve(
                 loop.remove_signal_handler(sig)
             token.undeclare()
             subscriber.undeclare()
+            watcher.undeclare()
         log.info(
             "plant %s down at t=%.1f s, rejected: %s",
             robot,

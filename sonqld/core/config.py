@@ -7,11 +7,16 @@ the same thing on every variable (the paper's "normalised variables").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal, Self
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+RANGE_MARGIN = 0.1
+"""Share of a range's span a sample's values may lie beyond it: real sensors overshoot a
+little (noise, a velocity estimated from clipped positions); further is a broken peer."""
 
 
 class LearningSettings(BaseModel):
@@ -142,6 +147,28 @@ class SONQLConfig(LearningSettings):
                 f"reward_low {self.reward_low} must be below reward_high {self.reward_high}"
             )
         return self
+
+    def out_of_range(
+        self,
+        state: Sequence[float],
+        action: float,
+        reward: float,
+        next_state: Sequence[float],
+    ) -> str | None:
+        """The first of a sample's values beyond its range by more than RANGE_MARGIN of the
+        span (`state[1]`, `action`, ...), or None. Finite but absurd values from a buggy or
+        hostile peer stop here, before the scalings and the network."""
+        for name, values, lows, highs in (
+            ("state", state, self.state_low, self.state_high),
+            ("next_state", next_state, self.state_low, self.state_high),
+            ("action", (action,), (self.action_low,), (self.action_high,)),
+            ("reward", (reward,), (self.reward_low,), (self.reward_high,)),
+        ):
+            for i, (x, lo, hi) in enumerate(zip(values, lows, highs, strict=True)):
+                slack = RANGE_MARGIN * (hi - lo)
+                if not lo - slack <= x <= hi + slack:
+                    return f"{name}[{i}]" if len(values) > 1 else name
+        return None
 
     @property
     def target_range(self) -> tuple[float, float]:
