@@ -38,8 +38,10 @@ from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 AVERAGE_WINDOW = 20
 MAX_TELEMETRY_REASONS = 60
 """Rejection reasons a telemetry message lists (its map holds at most 64); more are pooled."""
-MAX_WEIGHT = 1e6
-"""Largest |weight| accepted: beyond it float32 Q values overflow to inf and argmax is noise."""
+MAX_HIDDEN_WEIGHT = 1e3
+"""Largest |weight| of a hidden layer accepted (see `check_weights`)."""
+OUTPUT_BOUND_FACTOR = 10.0
+"""How far beyond the reward's own bound on |Q| an output layer may reach (`check_weights`)."""
 
 
 def capped(counts: Counter[str]) -> dict[str, int]:
@@ -59,9 +61,15 @@ class WeightsRejected(ValueError):
 
 
 def check_weights(msg: Weights, config: SONQLConfig) -> Layers:
-    """The layers of `msg` if they fit the network `config` describes.
+    """The layers of `msg` if they fit the network `config` describes, with magnitudes a
+    learnt network can have.
 
-    Finiteness needs no check here: `schemas.decode` refuses NaN and inf in any number.
+    The bound comes from the network: its inputs are scaled to [-1, 1] and its hidden units
+    are tanh, so the output layer's |weights| + |bias| bound |Q| itself, and a network whose
+    bound is OUTPUT_BOUND_FACTOR times what the reward allows (`SONQLConfig.q_bound`) has
+    not learnt that reward; a hidden weight beyond MAX_HIDDEN_WEIGHT turns its tanh unit
+    into a step (the learnt ones stay below 10). Finiteness needs no check here:
+    `schemas.decode` refuses NaN and inf in any number.
     """
     layers = msg.to_arrays()
     sizes = config.layer_sizes
@@ -69,9 +77,14 @@ def check_weights(msg: Weights, config: SONQLConfig) -> Layers:
     got = [w.shape for w, _ in layers]
     if got != want:
         raise WeightsRejected("shape", f"layers {got}, the config wants {want}")
-    biggest = max(float(np.abs(a).max(initial=0.0)) for layer in layers for a in layer)
-    if biggest > MAX_WEIGHT:
-        raise WeightsRejected("too_large", f"|weight| {biggest:.3g} > {MAX_WEIGHT:g}")
+    hidden = max(float(np.abs(a).max(initial=0.0)) for layer in layers[:-1] for a in layer)
+    if hidden > MAX_HIDDEN_WEIGHT:
+        raise WeightsRejected("too_large", f"|hidden weight| {hidden:.3g} > {MAX_HIDDEN_WEIGHT:g}")
+    w, b = layers[-1]
+    reach = float(np.abs(w).sum() + np.abs(b).sum())
+    limit = OUTPUT_BOUND_FACTOR * config.q_bound
+    if not reach <= limit:
+        raise WeightsRejected("too_large", f"|Q| may reach {reach:.3g} > {limit:.3g}")
     return layers
 
 
@@ -154,6 +167,8 @@ class Controller:
         self.reading: Any = None
         """The last reading sensed (the behaviour's `reading_type`)."""
         self.last_seq = -1
+        self.last_stamp = -math.inf
+        """The newest reading's stamp: a plant's time does not run backwards."""
         self.stale_reason = ""
 
     # -- weights -------------------------------------------------------------------------
@@ -202,8 +217,9 @@ class Controller:
             self.behaviour.reconfigure(self.behaviour.Settings.model_validate(cfg.task))
 
     def plant_restarted(self) -> None:
-        """The readings were stale: a restarted plant counts its readings from 0 again."""
-        self.last_seq = -1
+        """Another plant, or the readings were stale: a restarted plant counts its readings
+        and its time from 0 again."""
+        self.last_seq, self.last_stamp = -1, -math.inf
 
     def weights_cover(self, stamp: float, dofs: Iterable[str]) -> bool:
         """Each of `dofs` acts on weights trained on the sample stamped `stamp` or later."""
@@ -215,20 +231,29 @@ class Controller:
         """Whether `reading` is new and usable; repeats (same seq) are ignored silently."""
         if reading.seq <= self.last_seq:
             return False
+        if reading.stamp < self.last_stamp:
+            self.rejections[f"{self.reading_topic}:stamp_backwards"] += 1
+            return False
         why = self.behaviour.check(reading)
         if why is not None:
             self.rejections[f"{self.reading_topic}:{why}"] += 1
             return False
         return True
 
-    def sense(self, reading: Any) -> dict[str, LearningSample]:
+    def sense(self, reading: Any) -> dict[str, LearningSample] | None:
         """Phases 1-2: new states and rewards; the finished transition of each learnt DOF.
 
         A transition the behaviour says not to learn gets no sample (its reward still counts
         in the average); what the plant says it executed is the sample's action.
         """
-        self.last_seq, self.reading, self.stale_reason = reading.seq, reading, ""
         sensed = self.behaviour.sense(reading, list(self.learnt))
+        for dof, now in sensed.items():  # a behaviour's bug must not reach the network
+            config = self.learnt[dof].config
+            if config.out_of_range(now.state, None, now.reward, now.end_state or ()):
+                self.rejections[f"{self.reading_topic}:out_of_range"] += 1
+                return None
+        self.last_seq, self.last_stamp = reading.seq, reading.stamp
+        self.reading, self.stale_reason = reading, ""
         samples: dict[str, LearningSample] = {}
         for dof, slot in self.learnt.items():
             now = sensed[dof]
@@ -299,6 +324,9 @@ class Controller:
         assert slot.state is not None
         s = slot.config.scale_state(np.asarray(slot.state))
         q = q_values(slot.layers, s, slot.scaled_actions)
+        if not np.isfinite(q).all():  # unreachable with checked weights: never act on it
+            self.rejections[f"weights/{dof}:non_finite_q"] += 1
+            return self.behaviour.dofs[dof].safe_action
         start = run_start_probability(slot.epsilon, slot.hold)
         choice, random = epsilon_greedy_one(q, start, self.rng)
         slot.held = slot.hold - 1 if random else 0
@@ -318,7 +346,12 @@ class Controller:
 
     def _command(self, setpoints: dict[str, float], stamp: float) -> WireMessage:
         """The command, every set-point clamped to its DOF's action range."""
-        limits = self._limits
+        limits, specs = self._limits, self.behaviour.dofs
+        if not all(math.isfinite(v) for v in setpoints.values()):  # a behaviour's bug
+            self.rejections["command:non_finite"] += 1
+            setpoints = {
+                d: v if math.isfinite(v) else specs[d].safe_action for d, v in setpoints.items()
+            }
         cmd = self.behaviour.command(
             {str(d): min(max(v, limits[d][0]), limits[d][1]) for d, v in setpoints.items()},
             self.command_seq,

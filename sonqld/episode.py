@@ -85,7 +85,7 @@ def learn(
     run = LearningRun()
     for _ in range(ticks):
         ctl.accept(reading)
-        for dof, sample in ctl.sense(reading).items():
+        for dof, sample in (ctl.sense(reading) or {}).items():
             learner = learners[dof]
             learner.add(sample)
             for _ in range(sweeps):

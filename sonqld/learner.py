@@ -240,7 +240,12 @@ class Learner:
             )
 
     def _publish(self, s: _Stream) -> None:
-        s.weights.put(encode(s.learner.weights()), attachment=bus.wall_stamp())
+        try:
+            msg = s.learner.weights()
+        except ValueError as exc:  # unreachable after `sweep`'s guard: never crash on it
+            self.rejections.add(f"{s.sid.robot}/{s.sid.dof}:unpublishable", str(exc)[:200])
+        else:
+            s.weights.put(encode(msg), attachment=bus.wall_stamp())
         s.last_publish = time.monotonic()
         s.unpublished = False
 
@@ -282,18 +287,28 @@ class Learner:
                 continue
             if lock_step is not None and not s.paused:
                 for _ in range(lock_step):
-                    s.learner.sweep()
+                    self._sweep(key, s)
                 s.sweeps += lock_step
                 s.unpublished = True
                 self._publish_if_due(s)
 
+    def _sweep(self, key: str, s: _Stream) -> None:
+        """One sweep; one that went non-finite was undone by the stream: say so, count it."""
+        dropped = s.learner.dropped
+        if s.learner.sweep() is None:
+            self.rejections.add(
+                f"{key}:diverged",
+                f"a sweep left non-finite weights: undone, {s.learner.dropped - dropped} "
+                "samples dropped",
+            )
+
     def _sweep_all(self) -> bool:
         """One sweep per stream with samples; publish what is due. False if nothing to do."""
         worked = False
-        for s in self.streams.values():
+        for key, s in self.streams.items():
             if s.learner.db_size == 0 or s.paused:
                 continue
-            s.learner.sweep()
+            self._sweep(key, s)
             s.sweeps += 1
             worked = True
             self._publish_if_due(s)

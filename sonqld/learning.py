@@ -8,6 +8,7 @@ reproduce bit for bit.
 from __future__ import annotations
 
 import dataclasses
+import math
 import zlib
 from collections import deque
 from typing import Any
@@ -28,6 +29,39 @@ def stream_seed(base: int, key: str) -> int:
     return base * 1_000_003 + zlib.crc32(key.encode())
 
 
+class GoodState:
+    """A copy of a SONQL learner's weights and database as the last good sweep left them."""
+
+    def __init__(self) -> None:
+        self.weights: list[torch.Tensor] = []
+        self.average: list[torch.Tensor] = []
+        self.updates: np.ndarray = np.zeros(0, np.int64)
+        self.iterations = 0
+        self.db: dict[str, np.ndarray] = {}
+        self.used = 0
+        self.changes = -1
+        """`db.changes` when the database was copied (copied again only when it changed)."""
+
+    def keep(self, q: SONQL) -> None:
+        self.weights = [w.clone() for w in q.weights]
+        self.average = [a.clone() for a in q.average]
+        self.updates, self.iterations = q.updates.copy(), q.iterations
+        if q.db.changes != self.changes:
+            self.db = {name: getattr(q.db, name).copy() for name in SampleDatabase.ARRAYS}
+            self.used, self.changes = q.db.used, q.db.changes
+
+    def restore(self, q: SONQL) -> None:
+        """Put the copy back (copies of it: learning goes on in place)."""
+        q.weights = [w.clone() for w in self.weights]
+        q.average = [a.clone() for a in self.average]
+        q.updates, q.iterations = self.updates.copy(), self.iterations
+        db = q.db
+        for name in SampleDatabase.ARRAYS:
+            setattr(db, name, self.db[name].copy())
+        db.used = self.used
+        db.changes += 1  # the cached views of the stored samples are stale
+
+
 class StreamLearner:
     """The sample database and network of one (robot, behaviour, DOF) stream."""
 
@@ -42,6 +76,14 @@ class StreamLearner:
         self.td_loss: float | None = None
         self.source: str | None = None
         """The publisher (Zenoh source id) `next_seq` counts for; None before the first sample."""
+        self.diverged = 0
+        """Sweeps undone because they left a non-finite number."""
+        self.dropped = 0
+        """Samples dropped with them."""
+        self._good = GoodState()
+        self._good.keep(self.sonql)  # the random start: good until a sweep says otherwise
+        self._fresh = 0
+        """Samples stored since the last good sweep."""
 
     def add(self, sample: LearningSample) -> bool:
         """Store one sample; False (ignored) if `take` refused it."""
@@ -86,6 +128,7 @@ class StreamLearner:
                 sample.seq,
             )
         )
+        self._fresh += len(folded)
         for t in folded:
             self.sonql.observe(
                 np.asarray([t.state]),
@@ -102,10 +145,25 @@ class StreamLearner:
     def db_size(self) -> int:
         return int(self.sonql.db.sizes()[0])
 
-    def sweep(self) -> float:
-        """One learning iteration over the whole database; the mean squared TD error."""
-        self.td_loss = float(self.sonql.learn()[0])
-        return self.td_loss
+    def sweep(self) -> float | None:
+        """One learning iteration over the whole database; the mean squared TD error.
+
+        A sweep that leaves a non-finite weight or loss is undone: the network and the
+        database go back to the last good sweep's, the samples taken since are dropped
+        (`dropped`, `diverged`), and None is returned. Nothing non-finite is ever published
+        or checkpointed.
+        """
+        loss = float(self.sonql.learn()[0])
+        if math.isfinite(loss) and self.sonql.finite():
+            self.td_loss = loss
+            self._good.keep(self.sonql)
+            self._fresh = 0
+            return loss
+        self._good.restore(self.sonql)
+        self.diverged += 1
+        self.dropped += self._fresh
+        self._fresh = 0
+        return None
 
     def weights(self) -> Weights:
         """The greedy network as the next version of the stream's weights."""
@@ -187,3 +245,4 @@ class StreamLearner:
             for t in meta.get("pending", [])
         ]  # the newest n - 1: a checkpoint taken with a longer n_step may hold more
         self.folder.pending = deque(pending[len(pending) - self.folder.n + 1 :])
+        self._good.keep(self.sonql)

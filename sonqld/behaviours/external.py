@@ -80,6 +80,8 @@ class External(Behaviour):
         return behaviour_key(self.robot, self.behavior, BehaviourTopic.ACTION)
 
     def check(self, reading: Observation) -> str | None:
+        """Every DOF there, states of the right size, every value within its DOF's ranges
+        (with `sonqld.core.config.RANGE_MARGIN`)."""
         for name, spec in self._specs.items():
             state = reading.states.get(name)
             if state is None or name not in reading.rewards:
@@ -89,6 +91,11 @@ class External(Behaviour):
                 reading.end_states is not None and (end is None or len(end) != len(state))
             ):
                 return "state_size"
+            applied = reading.applied.get(name)
+            if spec.out_of_range(state, reading.rewards[name], applied) or (
+                end is not None and spec.out_of_range(end)
+            ):
+                return "out_of_range"
         return None
 
     def sense(self, reading: Observation, dofs: Sequence[str]) -> dict[str, Sensed]:

@@ -25,11 +25,18 @@ from pydantic import Field, model_validator
 
 from schemas import PlantTopic, SensorReading, VelocityCommand, plant_key
 from sonqld.contract import Behaviour, DofSpec, Sensed, Strict
+from sonqld.core.config import RANGE_MARGIN
 
 SURGE_LIMIT = 0.3
 """Set-points are clipped to ± this (m/s) by the vehicle's low-level controller [assumed]."""
 YAW_LIMIT = 0.5
 """Set-points are clipped to ± this (rad/s) [assumed]."""
+IMAGE_SPEED_BOUND = 10.0
+"""|image velocity| (normalised units/s) a reading may report: a finite difference of two
+positions in [-1, 1] over the 0.3 s sample stays within ±6.7."""
+VEHICLE_SPEED_BOUND = 5.0
+"""|measured surge (m/s) or yaw rate (rad/s)| a reading may report: ten times URIS's top
+speeds (≈ 0.45 m/s, 0.87 rad/s)."""
 
 
 class Dof(StrEnum):
@@ -304,8 +311,24 @@ class TargetFollowing(Behaviour):
         return plant_key(self.robot, PlantTopic.VELOCITY_COMMAND)
 
     def check(self, reading: SensorReading) -> str | None:
+        """Both DOFs there, and nothing the vehicle cannot have measured: image positions
+        within [-1, 1] and image velocities within ±IMAGE_SPEED_BOUND, vehicle velocities
+        within ±VEHICLE_SPEED_BOUND, applied set-points within their limits, a pose inside
+        twice the tank (each with `RANGE_MARGIN` of slack)."""
         if any(d.value not in reading.dofs for d in Dof):
             return "missing_dof"
+        slack = 1.0 + RANGE_MARGIN
+        for m in reading.dofs.values():
+            if not (abs(m.position) <= slack and abs(m.velocity) <= IMAGE_SPEED_BOUND):
+                return "out_of_range"
+        if not all(abs(v) <= VEHICLE_SPEED_BOUND for v in reading.vehicle_velocity.values()):
+            return "out_of_range"
+        for name, v in reading.applied_setpoints.items():
+            if name in self._specs and not abs(v) <= slack * self._specs[name].action_high:
+                return "out_of_range"
+        pose, tank = reading.pose, self.settings.wall.tank_radius
+        if pose is not None and not math.hypot(pose.x, pose.y) <= 2.0 * tank:
+            return "out_of_range"
         return None
 
     def sense(self, reading: SensorReading, dofs: Sequence[str]) -> dict[str, Sensed]:

@@ -150,25 +150,34 @@ class SONQLConfig(LearningSettings):
 
     def out_of_range(
         self,
-        state: Sequence[float],
-        action: float,
-        reward: float,
-        next_state: Sequence[float],
+        state: Sequence[float] = (),
+        action: float | None = None,
+        reward: float | None = None,
+        next_state: Sequence[float] = (),
     ) -> str | None:
-        """The first of a sample's values beyond its range by more than RANGE_MARGIN of the
+        """The first of the given values beyond its range by more than RANGE_MARGIN of the
         span (`state[1]`, `action`, ...), or None. Finite but absurd values from a buggy or
         hostile peer stop here, before the scalings and the network."""
-        for name, values, lows, highs in (
+        checks = [
             ("state", state, self.state_low, self.state_high),
             ("next_state", next_state, self.state_low, self.state_high),
-            ("action", (action,), (self.action_low,), (self.action_high,)),
-            ("reward", (reward,), (self.reward_low,), (self.reward_high,)),
-        ):
-            for i, (x, lo, hi) in enumerate(zip(values, lows, highs, strict=True)):
+        ]
+        if action is not None:
+            checks.append(("action", (action,), (self.action_low,), (self.action_high,)))
+        if reward is not None:
+            checks.append(("reward", (reward,), (self.reward_low,), (self.reward_high,)))
+        for name, values, lows, highs in checks:
+            for i, (x, lo, hi) in enumerate(zip(values, lows, highs, strict=False)):
                 slack = RANGE_MARGIN * (hi - lo)
-                if not lo - slack <= x <= hi + slack:
-                    return f"{name}[{i}]" if len(values) > 1 else name
+                if not lo - slack <= x <= hi + slack:  # NaN fails too
+                    return f"{name}[{i}]" if len(lows) > 1 else name
         return None
+
+    @property
+    def q_bound(self) -> float:
+        """|k·Q| a bounded reward allows: value_scale · max |reward| / (1 - γ)."""
+        reward = max(abs(self.reward_low), abs(self.reward_high))
+        return self.value_scale * reward / (1.0 - self.gamma)
 
     @property
     def target_range(self) -> tuple[float, float]:

@@ -128,6 +128,10 @@ class SONQL:
             np.float64
         )
 
+    def finite(self) -> bool:
+        """Whether every weight, and its average, is a finite number."""
+        return all(bool(torch.isfinite(t).all()) for t in (*self.weights, *self.average))
+
     def greedy_layers(self) -> Layers:
         """The weights the greedy policy should act on (Polyak-averaged when configured).
 

@@ -1,0 +1,182 @@
+"""No single message can crash, stall or take over a process: the checks behind it, unit by unit.
+
+Values, not only types (ranges with a margin, weights bounded by the network), non-finite
+numbers never escaping a sweep, and one followed identity per stream (`sonqld.identity`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from learning_defaults import dof_config, sonql_config
+
+from schemas import DofMeasurement, LearningSample, Observation, Pose2D, SensorReading, Weights
+from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+from sonqld.control import Controller, WeightsRejected, check_weights
+from sonqld.identity import Follower, token_source
+from sonqld.learning import StreamLearner
+
+STILL = DofMeasurement(position=0.0, velocity=0.0)
+
+
+def reading(seq: int, **change: object) -> SensorReading:
+    base = SensorReading(
+        seq=seq,
+        stamp=0.3 * seq,
+        target_visible=True,
+        dofs={
+            "x": DofMeasurement(position=0.1, velocity=0.0),
+            "yaw": DofMeasurement(position=-0.2, velocity=0.1),
+        },
+        vehicle_velocity={"x": 0.1, "yaw": 0.0},
+        applied_setpoints={"x": 0.0, "yaw": 0.1},
+        pose=Pose2D(x=0.0, y=0.0, yaw=0.0),
+    )
+    return base.model_copy(update=change)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"dofs": {"x": DofMeasurement(position=0.0, velocity=1e6), "yaw": STILL}},
+        {"vehicle_velocity": {"x": 1e300, "yaw": 0.0}},
+        {"applied_setpoints": {"x": 0.0, "yaw": 50.0}},
+        {"pose": Pose2D(x=1e9, y=0.0, yaw=0.0)},
+    ],
+)
+def test_a_uris_reading_with_finite_but_absurd_values_is_refused_and_counted(
+    change: dict[str, object],
+) -> None:
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    ctl = Controller(cfg, cfg.behaviour())
+    assert ctl.accept(reading(0))
+    assert not ctl.accept(reading(1, **change))
+    assert ctl.rejections["sensors:out_of_range"] == 1
+
+
+def test_a_reading_older_than_the_last_is_refused_until_the_plant_restarts() -> None:
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    ctl = Controller(cfg, cfg.behaviour())
+    ctl.accept(r := reading(5))
+    ctl.sense(r)
+    assert not ctl.accept(reading(6, stamp=0.1))
+    assert ctl.rejections["sensors:stamp_backwards"] == 1
+    ctl.plant_restarted()
+    assert ctl.accept(reading(0, stamp=0.0))
+
+
+def external_config() -> AppConfig:
+    dof = {
+        "state_names": ["p"],
+        "state_low": [0.0],
+        "state_high": [10.0],
+        "action_low": -1.0,
+        "action_high": 1.0,
+        "n_actions": 3,
+    }
+    return AppConfig(
+        robot="r1",
+        behavior="ext",
+        kind="external",
+        task={"dofs": {"a": dof}},
+        dofs={"a": dof_config()},
+    )
+
+
+@pytest.mark.parametrize(
+    ("states", "rewards", "applied", "ok"),
+    [
+        ([10.5], 0.0, {}, True),  # within the 10 % margin
+        ([12.0], 0.0, {}, False),
+        ([1.0], 1e6, {}, False),
+        ([1.0], 0.0, {"a": 1e9}, False),
+        ([math.nan], 0.0, {}, False),
+    ],
+)
+def test_an_observation_beyond_its_dofs_ranges_is_refused(
+    states: list[float], rewards: float, applied: dict[str, float], ok: bool
+) -> None:
+    cfg = external_config()
+    behaviour = cfg.behaviour()
+    obs = Observation.model_construct(
+        seq=1,
+        stamp=0.1,
+        states={"a": states},
+        rewards={"a": rewards},
+        terminal=False,
+        end_states=None,
+        applied=applied,
+    )
+    assert (behaviour.check(obs) is None) == ok
+
+
+def test_weights_finite_but_beyond_what_the_network_can_have_learnt_are_refused() -> None:
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    config = cfg.sonql(cfg.behaviour(), "yaw")  # k = 0.1, γ = 0.9: |k·Q| <= 1
+    rng = np.random.default_rng(0)
+    hidden = (rng.uniform(-2, 2, (6, 3)), rng.uniform(-2, 2, 6))
+    output = (rng.uniform(-0.5, 0.5, (1, 6)), np.zeros(1))
+
+    def weights(h: tuple[np.ndarray, np.ndarray], o: tuple[np.ndarray, np.ndarray]) -> Weights:
+        return Weights.from_arrays([h, o], version=1, stamp=0.0, samples_seen=1, db_size=1)
+
+    assert len(check_weights(weights(hidden, output), config)) == 2
+    with pytest.raises(WeightsRejected, match=r"\|Q\| may reach"):
+        check_weights(weights(hidden, (output[0] * 1e4, output[1])), config)
+    with pytest.raises(WeightsRejected, match="hidden weight"):
+        check_weights(weights((hidden[0] * 1e4, hidden[1]), output), config)
+
+
+def test_a_sweep_that_goes_non_finite_is_undone_and_its_samples_dropped() -> None:
+    config = sonql_config("yaw").model_copy(update={"learning_rate": 1e12})  # explodes
+    ln = StreamLearner(config.model_copy(update={"learning_rate": 0.1}), seed=0)
+    sample = LearningSample(
+        seq=0, stamp=0.0, state=[0.1, 0.0], action=0.1, reward=1.0, next_state=[0.1, 0.0]
+    )
+    ln.take(sample, "a")
+    assert ln.sweep() is not None
+    good = [w.clone() for w in ln.sonql.weights]
+    ln.sonql.config = config  # from here each step is absurd
+    for i in range(1, 4):
+        ln.take(sample.model_copy(update={"seq": i, "state": [-0.5 * i / 3, 0.2]}), "a")
+        ln.sweep()
+    assert ln.diverged >= 1 and ln.dropped >= 1
+    assert ln.sonql.finite()
+    assert ln.db_size >= 1
+    if ln.diverged == 3:  # every absurd sweep undone: the good weights are back, bit for bit
+        assert all(bool((w == g).all()) for w, g in zip(ln.sonql.weights, good, strict=True))
+    msg = ln.weights()  # publishable: finite
+    assert all(np.isfinite(a).all() for layer in msg.to_arrays() for a in layer)
+
+
+def test_a_follower_keeps_its_source_until_its_token_is_gone() -> None:
+    f = Follower(need_token=True)
+    f.up("daemon-a")
+    assert f.admit("daemon-a", 0.0) == (True, True)
+    assert f.admit("daemon-a", 0.1) == (True, False)
+    f.up("forger")
+    assert f.admit("forger", 0.2) == (False, False)  # the followed one is alive
+    assert f.admit("", 0.3) == (False, False)  # a plain put, no identity
+    f.gone("daemon-a")
+    assert f.admit("", 5.0) == (False, False)  # no token: may not take over samples
+    assert f.admit("daemon-b", 5.1) == (False, False)  # its token has not come yet
+    f.up("daemon-b")
+    assert f.admit("daemon-b", 5.2) == (True, True) and f.switches == 1
+
+
+def test_a_token_less_source_is_heard_until_one_with_a_token_speaks_or_after_silence() -> None:
+    f = Follower(need_token=False, silence=1.0)
+    assert f.admit("", 0.0) == (True, True)  # a tool's plain puts
+    assert f.admit("other", 0.5) == (False, False)  # no token, and the tool is talking
+    assert f.admit("other", 1.6) == (True, True)  # the tool went quiet for 1.1 s
+    f.up("plant")
+    assert f.admit("plant", 1.7) == (True, True)  # a publisher with a token takes over
+    assert f.admit("other", 9.0) == (False, False)  # while it lives, no one else
+
+
+def test_a_token_names_its_publisher() -> None:
+    key = "sonql/r/b/d/weights/@adv/pub/d0b510561145bf534808557c144eaf20/6/_"
+    assert token_source(key) == "d0b510561145bf534808557c144eaf20/6"
+    assert token_source("sonql/r/alive/learner") is None
