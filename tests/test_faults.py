@@ -315,3 +315,38 @@ def test_a_late_frame_is_acted_on_at_once_not_a_period_later(
     with rig.seen.lock:
         stamps = [c.stamp for _, c in rig.seen.commands if c.stamp <= stamp]
     assert len(stamps) == len(set(stamps)) == 13, f"one command per frame: {stamps}"
+
+
+def test_the_learners_sighup_takes_over_its_live_fields_and_refuses_a_bad_file(
+    tmp_path: Path, stack: ExitStack
+) -> None:
+    rig = Rig(stack, tmp_path, learner={"stats_period": 0.2})
+    rig.publish_spec()
+    learner = rig.start("learner")
+    wait_for(lambda: rig.seen.last("stats") is not None, "the learner's stats")
+    data = rig.cfg.model_dump(mode="json")
+    data["learner"]["publish_period"] = 0.5
+    data["learner"]["stats_period"] = 0.5
+    data["learner"]["seed"] = 9
+    data["dofs"]["yaw"]["learning"]["gamma"] = 0.5  # the daemon's: not the learner's business
+    rig.write_config(data)
+    learner.send_signal(signal.SIGHUP)
+    wait_for(lambda: "SIGHUP:" in rig.log("learner"), "the reload's log line")
+    log = rig.log("learner")
+    assert "learner.publish_period: 0.1 -> 0.5" in log and "learner.stats_period: 0.2 -> 0.5" in log
+    restart = [line for line in log.splitlines() if "needs a restart" in line]
+    assert restart and restart[-1].endswith("needs a restart: learner.seed")  # not dofs.*
+    (status,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
+    assert "learner.publish_period: 0.1 -> 0.5" in str(status.status["last_reload"])
+    # Stats now every 0.5 s instead of 0.2 s: the new period is in force.
+    with rig.seen.lock:
+        before = len(rig.seen.stats)
+    time.sleep(2.0)
+    with rig.seen.lock:
+        assert 2 <= len(rig.seen.stats) - before <= 6
+    rig.config_file.write_text("[learner\n")  # a broken file: refused whole, the process goes on
+    learner.send_signal(signal.SIGHUP)
+    wait_for(lambda: "config not reloaded" in rig.log("learner"), "the refusal")
+    assert learner.poll() is None
+    (status,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
+    assert "learner.publish_period: 0.1 -> 0.5" in str(status.status["last_reload"])
