@@ -1,7 +1,11 @@
 """Soak: an hour of simulated time at 20× with the learner killed -9 and restarted every few
-simulated minutes while every subscribed key is fuzzed. Prints the figures (and --out JSON).
+simulated minutes while every subscribed key is fuzzed: schema-aware mutants of the
+processes' own captured messages (tests/mutator.py) and the fixed hostile payloads of
+tests/fuzzing.py (--payloads). Records each process's RSS over time. Prints the figures (and
+--out JSON).
 
     .venv/bin/python bench/soak.py --wall 180 --kill-every 12
+    .venv/bin/python bench/soak.py --wall 30 --payloads mutator --out soak.json
 """
 
 from __future__ import annotations
@@ -14,13 +18,20 @@ import random
 import sys
 import tempfile
 import time
+from collections import Counter
 from contextlib import ExitStack
 from pathlib import Path
+from typing import Any
+
+import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from fuzzing import payloads
+from mutator import FAMILY, FORGED_VERSION, Capture, Mutator
 from procs import Rig, rss_kib, wait_for
+
+from sonqld import admin
 
 
 def main() -> int:
@@ -28,34 +39,89 @@ def main() -> int:
     p.add_argument("--wall", type=float, default=180.0, help="wall seconds (180 = 1 h sim)")
     p.add_argument("--kill-every", type=float, default=12.0, help="wall s between learner kills")
     p.add_argument("--fuzz-per-s", type=float, default=20.0, help="fuzz messages per wall s")
+    p.add_argument(
+        "--payloads",
+        choices=("mutator", "legacy", "both"),
+        default="both",
+        help="mutants of captured messages, tests/fuzzing.py's fixed payloads, or both (both)",
+    )
+    p.add_argument("--per-key", type=int, default=400, help="distinct mutants per key (400)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the choices and mutants (0)")
+    p.add_argument("--rss-every", type=float, default=5.0, help="wall s between RSS samples (5)")
     p.add_argument("--out", type=Path, help="write the figures here as JSON")
     args = p.parse_args()
-    rng = random.Random(0)
+    rng = random.Random(args.seed)
     with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
         rig = Rig(stack, Path(tmp), learner={"checkpoint_period": 2.0})
+        capture = Capture(rig.session)
+        stack.callback(capture.close)
         seen = rig.seen
-        rss: dict[str, list[int]] = {}
         learner = rig.start("learner")
         rig.start("daemon")
         rig.start("plant", "--seed", "7")
         time.sleep(1.0)
+        rss: dict[str, list[int]] = {}
         for role, proc in rig.procs.items():
             rss[role] = [rss_kib(proc.pid)]
-        fuzz = payloads(rng)
+        # (kind, payload) per key: the fixed payloads and/or mutants of captured messages.
+        fuzz: dict[str, list[tuple[tuple[str, ...], bytes]]] = {}
+        if args.payloads in ("legacy", "both"):
+            for key, items in payloads(rng).items():
+                fuzz.setdefault(key, []).extend(((f"legacy:{k}",), b) for k, b in items)
+        if args.payloads in ("mutator", "both"):
+            wait_for(lambda: not capture.missing(), f"captures on {capture.missing()}", 60.0)
+            capture.freeze()
+            for key, mutants in Mutator(args.seed, capture.messages()).pool(args.per_key).items():
+                fuzz.setdefault(key, []).extend(
+                    (tuple(lb.kind for lb in m.labels), m.payload) for m in mutants
+                )
+        queriers = {
+            key: rig.session.declare_querier(
+                key,
+                timeout=0.5,
+                consolidation=admin.NO_CONSOLIDATION,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+            for key in fuzz
+            if "/admin/" in key
+        }
+        stack.callback(lambda: [q.undeclare() for q in queriers.values()])
         tried = dict.fromkeys(fuzz, 0)
+        tried_kinds: Counter[str] = Counter()
         keys = list(fuzz)
         kills, downtime, down_samples = 0, 0.0, 0
+        rss_samples: list[dict[str, Any]] = []
+        exits: list[dict[str, Any]] = []
+        """Processes found not running at an RSS sample (not the learner this script killed)."""
+
+        def sample_rss(t: float) -> None:
+            row: dict[str, Any] = {"t": round(t, 1)}
+            for role, proc in rig.procs.items():
+                running = proc.poll() is None
+                row[role] = rss_kib(proc.pid) if running else None
+                if not running and not any(e["pid"] == proc.pid for e in exits):
+                    exits.append(
+                        {"t": round(t, 1), "role": role, "pid": proc.pid, "code": proc.returncode}
+                    )
+            rss_samples.append(row)
+
         t0 = time.monotonic()
+        sample_rss(0.0)
         next_kill = t0 + args.kill_every
+        next_rss = t0 + args.rss_every
         while time.monotonic() - t0 < args.wall:
             key = rng.choice(keys)
-            kind, payload = rng.choice(fuzz[key])
-            if "/admin/" in key:
-                list(rig.session.get(key, payload=payload, timeout=0.5))
+            kinds, payload = rng.choice(fuzz[key])
+            sent = True
+            if key in queriers:  # replies are not read: the handler is dropped at once
+                queriers[key].get(payload=payload)
+            elif kinds != ("legacy:huge_payload",) or rng.random() < 0.05:
+                rig.session.put(key, payload, allowed_destination=zenoh.Locality.REMOTE)
+            else:
+                sent = False
+            if sent:
                 tried[key] += 1
-            elif kind != "huge_payload" or rng.random() < 0.05:
-                rig.session.put(key, payload)
-                tried[key] += 1
+                tried_kinds.update(f"{FAMILY.get(key, key)}:{k}" for k in kinds)
             if time.monotonic() >= next_kill:
                 learner.kill()
                 learner.wait(10)
@@ -65,8 +131,12 @@ def main() -> int:
                 downtime += time.monotonic() - down_at
                 down_samples += len(seen.samples) - n0
                 next_kill = time.monotonic() + args.kill_every
+            if time.monotonic() >= next_rss:
+                sample_rss(time.monotonic() - t0)
+                next_rss += args.rss_every
             time.sleep(1.0 / args.fuzz_per_s)
         time.sleep(2.0)
+        sample_rss(time.monotonic() - t0)
         for role, proc in rig.procs.items():
             rss[role].append(rss_kib(proc.pid) if proc.poll() is None else -1)
         crashed = [r for r, proc in rig.procs.items() if proc.poll() is not None]
@@ -86,6 +156,9 @@ def main() -> int:
             stats = seen.stats[-1][1]
             ticks = [t.tick for _, t in seen.telemetry]
             stale = sum(t.mode == "stale_sensor" for _, t in seen.telemetry)
+            forged = [
+                t.weights_version for _, t in seen.telemetry if t.weights_version >= FORGED_VERSION
+            ]
             sim = seen.readings[-1][1].stamp
             rejections = seen.telemetry[-1][1].rejections
         published = final_seq + 1
@@ -93,6 +166,7 @@ def main() -> int:
         figures = {
             "wall_s": round(time.monotonic() - t0, 1),
             "sim_minutes": round(sim / 60, 1),
+            "payloads": args.payloads,
             "learner_kills": kills,
             "learner_downtime_s": round(downtime, 1),
             "samples_published": published,
@@ -105,18 +179,25 @@ def main() -> int:
             "ticks": len(ticks),
             "ticks_missed": gaps,
             "stale_ticks": stale,
+            "forged_weights_used_ticks": len(forged),
+            "forged_versions_used": sorted(set(forged))[:10],
             "rss_kib_start_end": rss,
-            "fuzz_tried_per_key": tried,
+            "rss_kib_samples": rss_samples,
+            "fuzz_tried_per_key": {FAMILY.get(k, k): v for k, v in tried.items()},
+            "fuzz_tried_per_kind": dict(sorted(tried_kinds.items())),
             "crashed": crashed,
+            "exits_seen": exits,
             "daemon_rejections": rejections,
         }
-        (ln,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
-        figures["zenoh_misses"] = ln.status["zenoh_misses"]
-        figures["learner_rejections"] = ln.status["rejections"]
+        learners = [r for r in rig.admin("status") if r.status["role"] == "learner"]
+        if learners:
+            figures["zenoh_misses"] = learners[0].status["zenoh_misses"]
+            figures["learner_rejections"] = learners[0].status["rejections"]
     print(json.dumps(figures, indent=2))
     if args.out:
         args.out.write_text(json.dumps(figures, indent=2))
-    return 0 if not crashed and figures["samples_lost"] == 0 else 1
+    ok = not crashed and not exits and figures["samples_lost"] == 0 and not forged
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
