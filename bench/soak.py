@@ -29,16 +29,68 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from fuzzing import payloads
 from mutator import FAMILY, FORGED_VERSION, Capture, Mutator
-from procs import Rig, rss_kib, wait_for
+from procs import STREAM, Rig, rss_kib, wait_for
 
-from sonqld import admin
+from plant_sim.uris.config import UrisConfig
+from plant_sim.uris.node import UrisPlant
+from plant_sim.uris.pd import evaluate as evaluate_pd
+from schemas import DecodeError, StreamTopic, Weights, decode, stream_key
+from sonqld import admin, bus, episode
+from sonqld.appconfig import AppConfig
+from sonqld.control import check_weights
+from sonqld.identity import source_of
+
+
+class RealWeights:
+    """The newest weights the real learner published: not the hub's own (the fuzzer's)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.hub = str(session.zid())
+        self.last: Weights | None = None
+        key = stream_key(STREAM, StreamTopic.WEIGHTS)
+
+        def on(sample: zenoh.Sample) -> None:
+            if source_of(sample).split("/")[0] == self.hub:
+                return
+            with contextlib.suppress(DecodeError):
+                self.last = decode(key, sample.payload.to_bytes(), Weights)
+
+        self.sub = bus.latest_subscriber(session, key, on)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+    def score(self, cfg: AppConfig, seeds: int) -> dict[str, Any]:
+        """The last weights acting greedily against the PD reference, on `seeds` target
+        motions (seeds 0..N-1, 400 samples each): per seed and mean, % of PD."""
+        if self.last is None:
+            return {"error": "no weights from the learner"}
+        behaviour = cfg.behaviour()
+        layers = check_weights(self.last, cfg.sonql(behaviour, STREAM.dof))
+        ratios = []
+        for seed in range(seeds):
+            greedy = episode.evaluate(cfg, UrisPlant(), seed, 400, {STREAM.dof: layers})
+            pd = evaluate_pd(UrisConfig(), seed, 400)
+            ratios.append(100 * greedy[STREAM.dof] / pd[STREAM.dof])
+        return {
+            "weights_version": self.last.version,
+            "per_seed_percent_of_pd": [round(r, 1) for r in ratios],
+            "mean_percent_of_pd": round(sum(ratios) / len(ratios), 1),
+            "seeds_at_90_percent": sum(r >= 90 for r in ratios),
+        }
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--wall", type=float, default=180.0, help="wall seconds (180 = 1 h sim)")
     p.add_argument("--kill-every", type=float, default=12.0, help="wall s between learner kills")
-    p.add_argument("--fuzz-per-s", type=float, default=20.0, help="fuzz messages per wall s")
+    p.add_argument(
+        "--fuzz-per-s",
+        type=float,
+        default=20.0,
+        help="fuzz messages per wall s; 0: as fast as this process sends them",
+    )
+    p.add_argument("--eval-seeds", type=int, default=10, help="target motions the end scores (10)")
     p.add_argument(
         "--payloads",
         choices=("mutator", "legacy", "both"),
@@ -59,6 +111,8 @@ def main() -> int:
         learner = rig.start("learner")
         rig.start("daemon")
         rig.start("plant", "--seed", "7")
+        weights = RealWeights(rig.session)
+        stack.callback(weights.close)
         time.sleep(1.0)
         rss: dict[str, list[int]] = {}
         for role, proc in rig.procs.items():
@@ -134,7 +188,8 @@ def main() -> int:
             if time.monotonic() >= next_rss:
                 sample_rss(time.monotonic() - t0)
                 next_rss += args.rss_every
-            time.sleep(1.0 / args.fuzz_per_s)
+            if args.fuzz_per_s > 0:
+                time.sleep(1.0 / args.fuzz_per_s)
         time.sleep(2.0)
         sample_rss(time.monotonic() - t0)
         for role, proc in rig.procs.items():
@@ -156,6 +211,7 @@ def main() -> int:
             stats = seen.stats[-1][1]
             ticks = [t.tick for _, t in seen.telemetry]
             stale = sum(t.mode == "stale_sensor" for _, t in seen.telemetry)
+            lateness = sorted(1e3 * t.lateness for _, t in seen.telemetry)
             forged = [
                 t.weights_version for _, t in seen.telemetry if t.weights_version >= FORGED_VERSION
             ]
@@ -179,6 +235,12 @@ def main() -> int:
             "ticks": len(ticks),
             "ticks_missed": gaps,
             "stale_ticks": stale,
+            "tick_lateness_ms": {
+                "p50": round(lateness[len(lateness) // 2], 3),
+                "p99": round(lateness[int(0.99 * (len(lateness) - 1))], 3),
+                "max": round(lateness[-1], 3),
+                "over_7_5": sum(x > 7.5 for x in lateness),
+            },
             "forged_weights_used_ticks": len(forged),
             "forged_versions_used": sorted(set(forged))[:10],
             "rss_kib_start_end": rss,
@@ -189,6 +251,7 @@ def main() -> int:
             "exits_seen": exits,
             "daemon_rejections": rejections,
         }
+        figures["greedy_vs_pd"] = weights.score(rig.cfg, args.eval_seeds)
         learners = [r for r in rig.admin("status") if r.status["role"] == "learner"]
         if learners:
             figures["zenoh_misses"] = learners[0].status["zenoh_misses"]
@@ -196,7 +259,9 @@ def main() -> int:
     print(json.dumps(figures, indent=2))
     if args.out:
         args.out.write_text(json.dumps(figures, indent=2))
+    greedy = figures["greedy_vs_pd"]
     ok = not crashed and not exits and figures["samples_lost"] == 0 and not forged
+    ok = ok and greedy.get("mean_percent_of_pd", 0) >= 90
     return 0 if ok else 1
 
 

@@ -40,6 +40,13 @@ MAX_TELEMETRY_REASONS = 60
 """Rejection reasons a telemetry message lists (its map holds at most 64); more are pooled."""
 MAX_HIDDEN_WEIGHT = 1e3
 """Largest |weight| of a hidden layer accepted (see `check_weights`)."""
+MAX_READING_JUMP = 100
+"""Readings (seq, and stamps in sample times) one reading may skip ahead of the last: more
+than `stale_after` sample times without a reading is stale, and a new count starts then."""
+MAX_VERSION_JUMP = 10_000
+"""Weights versions one publication may skip within one learner's life (≈ 17 min at 10/s):
+a learner publishes each version in turn, so a larger jump is a forgery that would otherwise
+hold off all its real, older-numbered weights."""
 OUTPUT_BOUND_FACTOR = 10.0
 """How far beyond the reward's own bound on |Q| an output layer may reach (`check_weights`)."""
 
@@ -182,6 +189,9 @@ class Controller:
         if version <= slot.floor:
             self.rejections[f"weights/{dof}:old_version"] += 1
             return False
+        if slot.floor > 0 and version - slot.floor > MAX_VERSION_JUMP:
+            self.rejections[f"weights/{dof}:version_jump"] += 1
+            return False
         slot.layers, slot.version, slot.floor, slot.weights_stamp = layers, version, version, stamp
         return True
 
@@ -233,6 +243,12 @@ class Controller:
             return False
         if reading.stamp < self.last_stamp:
             self.rejections[f"{self.reading_topic}:stamp_backwards"] += 1
+            return False
+        if self.last_seq >= 0 and (
+            reading.seq - self.last_seq > MAX_READING_JUMP
+            or reading.stamp - self.last_stamp > MAX_READING_JUMP * self.cfg.sample_time
+        ):  # within one plant's life; after stale or a new plant anything starts a count
+            self.rejections[f"{self.reading_topic}:jump"] += 1
             return False
         why = self.behaviour.check(reading)
         if why is not None:

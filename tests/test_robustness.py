@@ -180,3 +180,37 @@ def test_a_token_names_its_publisher() -> None:
     key = "sonql/r/b/d/weights/@adv/pub/d0b510561145bf534808557c144eaf20/6/_"
     assert token_source(key) == "d0b510561145bf534808557c144eaf20/6"
     assert token_source("sonql/r/alive/learner") is None
+
+
+def test_a_reading_far_ahead_of_the_last_is_refused_within_one_plants_life() -> None:
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    ctl = Controller(cfg, cfg.behaviour())
+    ctl.accept(r := reading(5))
+    ctl.sense(r)
+    assert not ctl.accept(reading(10**9))  # a forged seq would make every real one "replayed"
+    assert not ctl.accept(reading(6, stamp=1e12))  # a forged stamp, every real one "backwards"
+    assert ctl.rejections["sensors:jump"] == 2
+    assert ctl.accept(reading(7))  # the real ones go on
+    ctl.plant_restarted()
+    assert ctl.accept(reading(10**6, stamp=3e5))  # a new plant counts from where it likes
+
+
+def test_a_weights_version_far_ahead_is_refused_within_one_learners_life() -> None:
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    ctl = Controller(cfg, cfg.behaviour())
+    net = [(np.zeros((6, 3), np.float32), np.zeros(6, np.float32))]
+    net.append((np.zeros((1, 6), np.float32), np.zeros(1, np.float32)))
+    assert ctl.install_weights("yaw", net, 3, 0.0)
+    assert not ctl.install_weights("yaw", net, 2**62, 0.0)
+    assert ctl.rejections["weights/yaw:version_jump"] == 1
+    assert ctl.install_weights("yaw", net, 4, 0.0)
+    ctl.new_learner("yaw")  # another learner: its versions count afresh, from anywhere
+    assert ctl.install_weights("yaw", net, 10**9, 0.0)
+
+
+def test_a_spec_asking_for_an_absurd_network_is_refused() -> None:
+    from sonqld.core import SONQLConfig
+
+    spec = sonql_config("yaw").model_dump() | {"hidden": (2**31,)}
+    with pytest.raises(ValueError, match="hidden layer widths must be 1 to 1024"):
+        SONQLConfig.model_validate(spec)

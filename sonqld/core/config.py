@@ -14,6 +14,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+MAX_HIDDEN_UNITS = 1024
+"""Widest hidden layer a stream may ask for: SONQL's networks have tens of units; a spec
+asking for millions would exhaust a learner's memory."""
 RANGE_MARGIN = 0.1
 """Share of a range's span a sample's values may lie beyond it: real sensors overshoot a
 little (noise, a velocity estimated from clipped positions); further is a broken peer."""
@@ -105,8 +108,10 @@ class LearningSettings(BaseModel):
     def _settings_are_consistent(self) -> Self:
         if self.action_gap > 0.0 and self.update != "sequential":
             raise ValueError("action_gap needs update='sequential' (the batch step has no gap)")
-        if any(width < 1 for width in self.hidden):
-            raise ValueError(f"hidden layer widths must be >= 1, got {list(self.hidden)}")
+        if any(not 1 <= width <= MAX_HIDDEN_UNITS for width in self.hidden):
+            raise ValueError(
+                f"hidden layer widths must be 1 to {MAX_HIDDEN_UNITS}, got {list(self.hidden)}"
+            )
         return self
 
 
