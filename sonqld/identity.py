@@ -1,16 +1,19 @@
-"""Whom a stream listens to: one publisher at a time, by Zenoh identity, not by what it says.
+"""Whom a stream listens to: one peer at a time, by Zenoh identity, not by what it says.
 
-A message's source is its Zenoh entity (`zid/eid` from `sample.source_info`). A publisher
-declared with zenoh's advanced publisher and `publisher_detection` (sonqld's samples, weights,
-sensors, commands and specs) also holds a liveliness token `KEY/@adv/pub/ZID/EID/...` for as
-long as it lives: `watch` feeds those tokens to a `Follower`. The follower takes the first
-source it hears and keeps it; any other source is refused (`foreign_source`) while the one
-followed is alive, and a new one is taken only once the followed publisher's token is gone
-(a restarted learner, daemon or plant). A source without a token (a tool's plain `put`, or a
-publisher whose token has not arrived yet: tokens and data may travel apart) is followed
-while nobody else is; a publisher with a token replaces it, and where the caller allows it
-(readings, never samples or weights) so does a token-less one after `silence` seconds
-without a message from it.
+A message's source is the Zenoh session that published it (the `zid` in its source info):
+one process, a daemon, a learner or a plant. A publisher declared with zenoh's advanced
+publisher and `publisher_detection` (sonqld's samples, specs, weights, sensors and commands)
+holds a liveliness token `KEY/@adv/pub/ZID/...` for as long as it lives: `watch` feeds those
+tokens to a `Follower`, which keeps one source per stream:
+- a source holding a token is followed when nobody is, or when the followed one's tokens
+  are all gone (a restarted learner, daemon or plant); any other source is refused
+  (`foreign_source`) while the followed one lives;
+- where `need_token` (samples, specs, weights), a source without a token is never heard.
+  Data that outran its publisher's token is not lost: those subscribers ask the publisher's
+  cache for history when its token arrives;
+- elsewhere (readings: a tool's plain `put` has no token) a token-less source is heard while
+  no publisher with a token is up, and replaced by another token-less one only after
+  `silence` seconds without a message from it.
 
 Thread-safe: Zenoh's threads call `up`, `gone` and `admit`.
 """
@@ -18,6 +21,7 @@ Thread-safe: Zenoh's threads call `up`, `gone` and `admit`.
 from __future__ import annotations
 
 import threading
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -29,17 +33,17 @@ TOKENS_TIMEOUT_S = 1.0
 
 
 def source_of(sample: zenoh.Sample) -> str:
-    """`zid/eid` of the entity that published `sample`; "" when Zenoh gives none."""
+    """The `zid` of the session that published `sample`; "" when Zenoh gives none."""
     info = sample.source_info
     sid = info.source_id if info is not None else None
-    return f"{sid.zid}/{sid.eid}" if sid is not None else ""
+    return str(sid.zid) if sid is not None else ""
 
 
 def token_source(key: str) -> str | None:
-    """The `zid/eid` an advanced publisher's liveliness token names, or None."""
+    """The `zid` an advanced publisher's liveliness token names, or None."""
     _, sep, rest = key.partition(ADV_PUB)
-    parts = rest.split("/")
-    return f"{parts[0]}/{parts[1]}" if sep and len(parts) >= 2 else None
+    zid = rest.split("/")[0]
+    return zid if sep and zid else None
 
 
 class Follower:
@@ -49,27 +53,29 @@ class Follower:
         self, *, need_token: bool, silence: float | None = None, followed: str | None = None
     ) -> None:
         self.need_token = need_token
-        """Only a publisher holding a token may take over (samples, weights); else also a
-        plain put (a tool's readings), once the followed one's token went or after `silence`."""
         self.silence = silence
+        """Seconds a token-less followed source must be silent before another replaces it."""
         self.followed = followed
-        """The source listened to (None: the next one heard is taken)."""
+        """The source listened to (None: the next one admitted is taken)."""
         self.switches = 0
         """Times a new source was taken after the first."""
-        self._alive: set[str] = set()
+        self._tokens: Counter[str] = Counter()
+        """Live tokens per source (a process may hold several: a stream's samples and spec)."""
         self._had_token = False
         self._heard = -float("inf")
         self._lock = threading.Lock()
 
     def up(self, source: str) -> None:
         with self._lock:
-            self._alive.add(source)
+            self._tokens[source] += 1
             if source == self.followed:
                 self._had_token = True
 
     def gone(self, source: str) -> None:
         with self._lock:
-            self._alive.discard(source)
+            self._tokens[source] -= 1
+            if self._tokens[source] <= 0:
+                del self._tokens[source]
 
     def admit(self, source: str, now: float) -> tuple[bool, bool]:
         """(listen to this message, its source is newly followed)."""
@@ -77,14 +83,15 @@ class Follower:
             if source == self.followed:
                 self._heard = now
                 return True, False
-            alive = source in self._alive
+            alive = source in self._tokens
+            if not alive and (self.need_token or self._tokens):
+                return False, False  # no identity, or someone with one is there
             if self.followed is not None:
-                if self.followed in self._alive:
+                if self.followed in self._tokens:
                     return False, False
                 quiet = self.silence is not None and now - self._heard >= self.silence
-                handover = alive or (not self.need_token and (self._had_token or quiet))
-                if not handover:
-                    return False, False
+                if not (alive or self._had_token or quiet):
+                    return False, False  # a token-less one, still talking
                 self.switches += 1
             self.followed, self._heard, self._had_token = source, now, alive
             return True, True

@@ -110,7 +110,7 @@ class Learner:
     waiting: dict[str, deque[tuple[str, LearningSample]]] = field(default_factory=dict)
     """Samples of a stream whose spec has not come yet, (source, sample), oldest first."""
     daemons: dict[str, Follower] = field(default_factory=dict)
-    """Per samples and per spec key, the daemon listened to (`sonqld.identity`)."""
+    """Per stream (`sonql/R/B/D`), the daemon listened to (`sonqld.identity`)."""
     wake: threading.Event = field(default_factory=threading.Event)
     streams: dict[str, _Stream] = field(default_factory=dict)
     rejections: Rejections = field(default_factory=lambda: Rejections(log))
@@ -133,10 +133,12 @@ class Learner:
         )
 
     def daemon(self, key: str) -> Follower:
-        """The follower of the daemon that feeds `key` (samples or spec: one per key)."""
-        follower = self.daemons.get(key)
+        """The follower of the daemon that feeds the stream of `key` (its samples or spec:
+        one daemon per stream)."""
+        stream = key.rsplit("/", 1)[0]
+        follower = self.daemons.get(stream)
         if follower is None:  # setdefault: Zenoh's threads and the main one may race here
-            follower = self.daemons.setdefault(key, Follower(need_token=True))
+            follower = self.daemons.setdefault(stream, Follower(need_token=True))
         return follower
 
     def on_token(self, key: str, source: str, alive: bool) -> None:
@@ -385,7 +387,7 @@ class Learner:
                 continue
             ln = s.learner
             if ln.source:  # its daemon's history resumes the stream, not whoever speaks first
-                self.daemons[key] = Follower(need_token=True, followed=ln.source)
+                self.daemons[key.rsplit("/", 1)[0]] = Follower(need_token=True, followed=ln.source)
             log.info(
                 "restored %s from %s: %d samples received, db %d, weights v%d, next seq %s",
                 key,

@@ -151,22 +151,26 @@ def test_a_sweep_that_goes_non_finite_is_undone_and_its_samples_dropped() -> Non
     assert all(np.isfinite(a).all() for layer in msg.to_arrays() for a in layer)
 
 
-def test_a_follower_keeps_its_source_until_its_token_is_gone() -> None:
+def test_a_follower_keeps_its_source_until_its_tokens_are_gone() -> None:
     f = Follower(need_token=True)
+    assert f.admit("daemon-a", 0.0) == (False, False)  # no token yet: history brings it back
     f.up("daemon-a")
-    assert f.admit("daemon-a", 0.0) == (True, True)
-    assert f.admit("daemon-a", 0.1) == (True, False)
+    f.up("daemon-a")  # its samples' and its spec's publishers
+    assert f.admit("daemon-a", 0.1) == (True, True)
+    assert f.admit("daemon-a", 0.2) == (True, False)
     f.up("forger")
-    assert f.admit("forger", 0.2) == (False, False)  # the followed one is alive
-    assert f.admit("", 0.3) == (False, False)  # a plain put, no identity
+    assert f.admit("forger", 0.3) == (False, False)  # the followed one is alive
+    assert f.admit("", 0.4) == (False, False)  # a plain put: no identity
     f.gone("daemon-a")
-    assert f.admit("", 5.0) == (False, False)  # no token: may not take over samples
+    assert f.admit("forger", 0.5) == (False, False)  # one of daemon-a's tokens is still up
+    f.gone("daemon-a")
+    assert f.admit("", 5.0) == (False, False)  # never a token-less one for samples
     assert f.admit("daemon-b", 5.1) == (False, False)  # its token has not come yet
     f.up("daemon-b")
     assert f.admit("daemon-b", 5.2) == (True, True) and f.switches == 1
 
 
-def test_a_token_less_source_is_heard_until_one_with_a_token_speaks_or_after_silence() -> None:
+def test_a_token_less_source_is_heard_only_while_nobody_with_a_token_is_up() -> None:
     f = Follower(need_token=False, silence=1.0)
     assert f.admit("", 0.0) == (True, True)  # a tool's plain puts
     assert f.admit("other", 0.5) == (False, False)  # no token, and the tool is talking
@@ -174,11 +178,14 @@ def test_a_token_less_source_is_heard_until_one_with_a_token_speaks_or_after_sil
     f.up("plant")
     assert f.admit("plant", 1.7) == (True, True)  # a publisher with a token takes over
     assert f.admit("other", 9.0) == (False, False)  # while it lives, no one else
+    g = Follower(need_token=False, silence=1.0)
+    g.up("plant")
+    assert g.admit("", 0.0) == (False, False)  # a plant with a token is up: wait for it
 
 
-def test_a_token_names_its_publisher() -> None:
+def test_a_token_names_its_publishers_session() -> None:
     key = "sonql/r/b/d/weights/@adv/pub/d0b510561145bf534808557c144eaf20/6/_"
-    assert token_source(key) == "d0b510561145bf534808557c144eaf20/6"
+    assert token_source(key) == "d0b510561145bf534808557c144eaf20"
     assert token_source("sonql/r/alive/learner") is None
 
 
