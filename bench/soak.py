@@ -41,6 +41,11 @@ from sonqld.control import check_weights
 from sonqld.identity import source_of
 
 
+def daemon_table(daemon: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Rig's keyword for a `[daemon]` override, none if empty."""
+    return {"daemon": daemon} if daemon else {}
+
+
 class RealWeights:
     """The newest weights the real learner published: not the hub's own (the fuzzer's)."""
 
@@ -92,6 +97,11 @@ def main() -> int:
     )
     p.add_argument("--eval-seeds", type=int, default=10, help="target motions the end scores (10)")
     p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="daemon and plant at SCHED_FIFO 20, as `sonqld demo` runs them (default: normal)",
+    )
+    p.add_argument(
         "--payloads",
         choices=("mutator", "legacy", "both"),
         default="both",
@@ -104,13 +114,16 @@ def main() -> int:
     args = p.parse_args()
     rng = random.Random(args.seed)
     with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
-        rig = Rig(stack, Path(tmp), learner={"checkpoint_period": 2.0})
+        realtime = {"policy": "fifo", "priority": 20, "lock_memory": False}
+        daemon = {"time_scale": 20.0, "realtime": realtime} if args.realtime else {}
+        rig = Rig(stack, Path(tmp), learner={"checkpoint_period": 2.0}, **daemon_table(daemon))
         capture = Capture(rig.session)
         stack.callback(capture.close)
         seen = rig.seen
         learner = rig.start("learner")
         rig.start("daemon")
-        rig.start("plant", "--seed", "7")
+        frame_clock = ["--realtime-priority", "20", "--spin", "0.002"] if args.realtime else []
+        rig.start("plant", "--seed", "7", *frame_clock)
         weights = RealWeights(rig.session)
         stack.callback(weights.close)
         time.sleep(1.0)

@@ -65,7 +65,7 @@ from sonqld.clock import TickClock
 from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, WeightsRejected, check_weights
 from sonqld.core import Layers
-from sonqld.identity import Follower, feed, source_of, watch
+from sonqld.identity import Follower, Gate, feed, source_of, watch
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
 
@@ -246,7 +246,7 @@ class Daemon:
         stale = cfg.daemon.stale_after * self.sample_period
         self.plant = Follower(need_token=False, silence=stale)
         """The plant the readings come from: another is heard only once it has gone."""
-        self.learners = {d: Follower(need_token=True) for d in self.streams}
+        self.learners = {d: Gate(Follower(need_token=True)) for d in self.streams}
         """Per DOF, the learner whose weights are used: another only once it has gone."""
         self._declared.append(watch(session, readings, feed(self.plant)))
         self._declared.append(
@@ -296,18 +296,23 @@ class Daemon:
         def callback(sample: zenoh.Sample) -> None:
             """Zenoh's thread: only the followed learner's weights are decoded and checked."""
             age = bus.stamp_age(sample)
-            admitted, new = self.learners[dof].admit(source_of(sample), time.monotonic())
-            if not admitted:
+
+            def deliver(new: bool) -> None:
+                try:
+                    msg = decode(key, sample.payload.to_bytes(), Weights)
+                    layers = check_weights(msg, config)
+                except (DecodeError, WeightsRejected) as exc:
+                    self.rejections.add(f"weights/{dof}:{exc.reason}", str(exc))
+                    return
+                published = time.monotonic() - (age or 0.0)
+                self._threadsafe(
+                    self.on_weights, dof, layers, msg.version, msg.stamp, published, new
+                )
+
+            def refuse() -> None:
                 self.rejections.add(f"weights/{dof}:foreign_source")
-                return
-            try:
-                msg = decode(key, sample.payload.to_bytes(), Weights)
-                layers = check_weights(msg, config)
-            except (DecodeError, WeightsRejected) as exc:
-                self.rejections.add(f"weights/{dof}:{exc.reason}", str(exc))
-                return
-            published = time.monotonic() - (age or 0.0)
-            self._threadsafe(self.on_weights, dof, layers, msg.version, msg.stamp, published, new)
+
+            self.learners[dof].offer(source_of(sample), time.monotonic(), deliver, refuse)
 
         return callback
 

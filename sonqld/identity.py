@@ -21,7 +21,8 @@ Thread-safe: Zenoh's threads call `up`, `gone` and `admit`.
 from __future__ import annotations
 
 import threading
-from collections import Counter
+import time
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -77,6 +78,12 @@ class Follower:
             if self._tokens[source] <= 0:
                 del self._tokens[source]
 
+    def would_follow(self, source: str) -> bool:
+        """Whether `source` would be followed if its token came now (a message that outran
+        it is worth holding; see `Gate`)."""
+        with self._lock:
+            return bool(source) and (self.followed is None or self.followed not in self._tokens)
+
     def admit(self, source: str, now: float) -> tuple[bool, bool]:
         """(listen to this message, its source is newly followed)."""
         with self._lock:
@@ -95,6 +102,71 @@ class Follower:
                 self.switches += 1
             self.followed, self._heard, self._had_token = source, now, alive
             return True, True
+
+
+HOLD_S = 5.0
+"""Seconds a message that outran its publisher's token is held for it (`Gate`)."""
+HOLD_MAX = 1024
+"""Messages held per source at most; older ones are dropped first."""
+
+
+class Gate:
+    """A `Follower` that holds what outran its publisher's token instead of refusing it.
+
+    Tokens and data travel apart: the first messages of a new daemon or learner can come
+    before its token, and an advanced subscriber does not deliver the same sample twice, so
+    refusing them would lose them. They wait here (at most HOLD_S, HOLD_MAX per source) and go
+    on, in order, when the token comes; what no token claims is refused in the end.
+    """
+
+    def __init__(self, follower: Follower) -> None:
+        self.follower = follower
+        self._held: dict[str, deque[tuple[float, Callable[[], None], Callable[[], None]]]] = {}
+        self._lock = threading.Lock()
+
+    def offer(
+        self,
+        source: str,
+        now: float,
+        deliver: Callable[[bool], None],
+        refuse: Callable[[], None],
+    ) -> None:
+        """`deliver(new_source)` now, later (the token came), or never (`refuse` instead)."""
+        admitted, new = self.follower.admit(source, now)
+        if admitted:
+            deliver(new)
+            return
+        if not (self.follower.need_token and self.follower.would_follow(source)):
+            refuse()
+            return
+        with self._lock:
+            self._expire(now)
+            held = self._held.setdefault(source, deque(maxlen=HOLD_MAX))
+            if len(held) == HOLD_MAX:
+                held[0][2]()
+
+            def retry() -> None:
+                self.offer(source, time.monotonic(), deliver, refuse)
+
+            held.append((now, retry, refuse))
+
+    def up(self, source: str) -> None:
+        self.follower.up(source)
+        with self._lock:
+            held = self._held.pop(source, deque())
+        for _, retry, _ in held:
+            retry()
+
+    def gone(self, source: str) -> None:
+        self.follower.gone(source)
+
+    def _expire(self, now: float) -> None:
+        for source in list(self._held):
+            held = self._held[source]
+            while held and now - held[0][0] > HOLD_S:
+                held.popleft()[2]()
+            if not held:
+                del self._held[source]
 
 
 def watch(session: zenoh.Session, key: str, on_token: Callable[[str, str, bool], None]) -> Any:
@@ -117,8 +189,8 @@ def watch(session: zenoh.Session, key: str, on_token: Callable[[str, str, bool],
     return subscriber
 
 
-def feed(follower: Follower) -> Callable[[str, str, bool], None]:
-    """`watch`'s callback for the follower of one key."""
+def feed(follower: Follower | Gate) -> Callable[[str, str, bool], None]:
+    """`watch`'s callback for the follower (or gate) of one key."""
 
     def on_token(key: str, source: str, alive: bool) -> None:
         (follower.up if alive else follower.gone)(source)

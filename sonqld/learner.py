@@ -60,7 +60,7 @@ from sonqld import admin, bus, identity
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
 from sonqld.core import LearningSettings, SONQLConfig
-from sonqld.identity import Follower, source_of
+from sonqld.identity import Follower, Gate, source_of
 from sonqld.learning import StreamLearner, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
@@ -109,7 +109,7 @@ class Learner:
     """Per samples key, the config its daemon last published."""
     waiting: dict[str, deque[tuple[str, LearningSample]]] = field(default_factory=dict)
     """Samples of a stream whose spec has not come yet, (source, sample), oldest first."""
-    daemons: dict[str, Follower] = field(default_factory=dict)
+    daemons: dict[str, Gate] = field(default_factory=dict)
     """Per stream (`sonql/R/B/D`), the daemon listened to (`sonqld.identity`)."""
     wake: threading.Event = field(default_factory=threading.Event)
     streams: dict[str, _Stream] = field(default_factory=dict)
@@ -132,56 +132,62 @@ class Learner:
             StreamTopic.SAMPLES, robot=c.robot, behavior=c.behavior
         )
 
-    def daemon(self, key: str) -> Follower:
-        """The follower of the daemon that feeds the stream of `key` (its samples or spec:
-        one daemon per stream)."""
+    def daemon(self, key: str) -> Gate:
+        """The gate of the daemon that feeds the stream of `key` (its samples or spec: one
+        daemon per stream)."""
         stream = key.rsplit("/", 1)[0]
-        follower = self.daemons.get(stream)
-        if follower is None:  # setdefault: Zenoh's threads and the main one may race here
-            follower = self.daemons.setdefault(stream, Follower(need_token=True))
-        return follower
+        gate = self.daemons.get(stream)
+        if gate is None:  # setdefault: Zenoh's threads and the main one may race here
+            gate = self.daemons.setdefault(stream, Gate(Follower(need_token=True)))
+        return gate
 
     def on_token(self, key: str, source: str, alive: bool) -> None:
         """Zenoh's thread: a daemon's samples or spec publisher appeared or went."""
-        follower = self.daemon(key)
-        (follower.up if alive else follower.gone)(source)
+        gate = self.daemon(key)
+        (gate.up if alive else gate.gone)(source)
+
+    def _refuser(self, key: str) -> Callable[[], None]:
+        return lambda: self.rejections.add(f"{key}:foreign_source")
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh's thread: the followed daemon's samples are decoded and queued (deque
         appends are atomic); another's cost a look-up."""
         key = str(sample.key_expr)
         source = source_of(sample)
-        if not self.daemon(key).admit(source, time.monotonic())[0]:
-            self.rejections.add(f"{key}:foreign_source")
-            return
-        try:
-            self.inbox.append((key, source, decode(key, sample.payload.to_bytes(), LearningSample)))
-        except DecodeError as exc:
-            self.rejections.add(f"{key}:{exc.reason}", exc.detail)
-            return
-        self.wake.set()
+
+        def deliver(new: bool) -> None:
+            try:
+                message = decode(key, sample.payload.to_bytes(), LearningSample)
+            except DecodeError as exc:
+                self.rejections.add(f"{key}:{exc.reason}", exc.detail)
+                return
+            self.inbox.append((key, source, message))
+            self.wake.set()
+
+        self.daemon(key).offer(source, time.monotonic(), deliver, self._refuser(key))
 
     def spec_pattern(self) -> str:
         return self.pattern().removesuffix(StreamTopic.SAMPLES) + StreamTopic.SPEC
 
     def on_spec(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: decode a daemon's stream spec and queue it."""
+        """Zenoh's thread: decode the followed daemon's stream spec and queue it."""
         key = str(sample.key_expr)
-        if not self.daemon(key).admit(source_of(sample), time.monotonic())[0]:
-            self.rejections.add(f"{key}:foreign_source")
-            return
-        try:
-            spec = decode(key, sample.payload.to_bytes(), StreamSpec)
-            config = SONQLConfig.model_validate(spec.sonql)
-        except DecodeError as exc:
-            self.rejections.add(f"{key}:{exc.reason}", exc.detail)
-            return
-        except ValueError as exc:  # pydantic's ValidationError: not settings SONQL can run
-            self.rejections.add(f"{key}:bad_spec", str(exc).splitlines()[0])
-            return
-        samples = key.removesuffix(StreamTopic.SPEC) + StreamTopic.SAMPLES
-        self.spec_inbox.append((samples, config))
-        self.wake.set()
+
+        def deliver(new: bool) -> None:
+            try:
+                spec = decode(key, sample.payload.to_bytes(), StreamSpec)
+                config = SONQLConfig.model_validate(spec.sonql)
+            except DecodeError as exc:
+                self.rejections.add(f"{key}:{exc.reason}", exc.detail)
+                return
+            except ValueError as exc:  # pydantic's ValidationError: not settings SONQL can run
+                self.rejections.add(f"{key}:bad_spec", str(exc).splitlines()[0])
+                return
+            samples = key.removesuffix(StreamTopic.SPEC) + StreamTopic.SAMPLES
+            self.spec_inbox.append((samples, config))
+            self.wake.set()
+
+        self.daemon(key).offer(source_of(sample), time.monotonic(), deliver, self._refuser(key))
 
     def on_miss(self, miss: zenoh.ext.Miss) -> None:
         """Zenoh's thread: samples its recovery could not get back (backlog overflow)."""
@@ -387,7 +393,8 @@ class Learner:
                 continue
             ln = s.learner
             if ln.source:  # its daemon's history resumes the stream, not whoever speaks first
-                self.daemons[key.rsplit("/", 1)[0]] = Follower(need_token=True, followed=ln.source)
+                follower = Follower(need_token=True, followed=ln.source)
+                self.daemons[key.rsplit("/", 1)[0]] = Gate(follower)
             log.info(
                 "restored %s from %s: %d samples received, db %d, weights v%d, next seq %s",
                 key,

@@ -221,3 +221,27 @@ def test_a_spec_asking_for_an_absurd_network_is_refused() -> None:
     spec = sonql_config("yaw").model_dump() | {"hidden": (2**31,)}
     with pytest.raises(ValueError, match="hidden layer widths must be 1 to 1024"):
         SONQLConfig.model_validate(spec)
+
+
+def test_a_gate_holds_what_outran_its_publishers_token_and_refuses_the_rest() -> None:
+    from sonqld.identity import HOLD_S, Gate
+
+    gate = Gate(Follower(need_token=True))
+    got: list[tuple[str, bool]] = []
+    refused: list[str] = []
+
+    def offer(source: str, what: str, now: float) -> None:
+        gate.offer(source, now, lambda new: got.append((what, new)), lambda: refused.append(what))
+
+    offer("daemon", "spec", 0.0)  # before its token: held, not lost
+    offer("daemon", "sample 0", 0.1)
+    assert got == [] and refused == []
+    gate.up("daemon")
+    assert got == [("spec", True), ("sample 0", False)]  # in order, once the token came
+    offer("daemon", "sample 1", 0.2)
+    offer("forger", "forged", 0.3)  # the followed daemon lives: refused at once
+    assert got[-1] == ("sample 1", False) and refused == ["forged"]
+    gate.gone("daemon")
+    offer("nobody", "unclaimed", 1.0)  # held for a token that never comes...
+    offer("nobody", "later", 1.0 + HOLD_S + 0.1)  # ...and refused when it is too old
+    assert refused == ["forged", "unclaimed"]
