@@ -54,6 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     admin.add_parser(commands)
 
+    router = commands.add_parser("router", help="a Zenoh router for several machines")
+    router.add_argument("--config", help="Zenoh json5 file (deploy/zenoh/router*.json5)")
+    router.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447"
+    )
+    _log_level(router)
+
     _demo_arguments(commands.add_parser("demo", help="plant, learner and daemon over Zenoh"))
     return parser
 
@@ -140,6 +147,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"sonqld: invalid config: {problem}", file=sys.stderr)
             return 2
         exit_now(learn(cfg, lambda: load(args.config)))
+    if args.command == "router":
+        import zenoh
+
+        from sonqld import router
+
+        logging.basicConfig(
+            level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+        )
+        try:
+            conf = router.router_config(args.config, args.listen)
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            print(f"sonqld: invalid router config: {exc}", file=sys.stderr)
+            return 2
+        try:
+            exit_now(router.serve(conf))
+        except zenoh.ZError as exc:
+            print(f"sonqld router: {exc}", file=sys.stderr)
+            return 1
     if args.command == "demo":
         from sonqld.demo import run_demo
 

@@ -19,7 +19,7 @@ from sonqld.cli import build_parser
 ROOT = Path(__file__).resolve().parents[1]
 UNITS = ROOT / "deploy" / "systemd"
 VENV_BIN = "/opt/sonqld/venv/bin/"
-NAMES = ["sonqld-daemon", "sonqld-learner", "sonqld-plant", "sonqld-dashboard"]
+NAMES = ["sonqld-daemon", "sonqld-learner", "sonqld-plant", "sonqld-dashboard", "sonqld-router"]
 HARDENING = {
     "NoNewPrivileges": "yes",
     "ProtectSystem": "strict",
@@ -82,7 +82,7 @@ def test_learner_is_low_priority_and_keeps_state() -> None:
 def test_reload_is_sighup_exactly_where_it_is_handled() -> None:
     for name in ("sonqld-daemon", "sonqld-learner"):  # both reload live fields on SIGHUP
         assert _unit(name)["Service"]["ExecReload"] == "/bin/kill -HUP $MAINPID"
-    for name in ("sonqld-plant", "sonqld-dashboard"):
+    for name in ("sonqld-plant", "sonqld-dashboard", "sonqld-router"):
         assert "ExecReload" not in _unit(name)["Service"]
 
 
@@ -101,6 +101,7 @@ def _console_scripts() -> set[str]:
         ("sonqld-daemon", "run"),
         ("sonqld-learner", "learn"),
         ("sonqld-dashboard", "dashboard"),
+        ("sonqld-router", "router"),
     ],
 )
 def test_sonqld_exec_start_parses(name: str, command: str) -> None:
