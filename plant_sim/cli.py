@@ -7,6 +7,8 @@ import argparse
 import asyncio
 import logging
 import sys
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -42,37 +44,14 @@ def _realtime(p: argparse.ArgumentParser) -> None:
 
 
 def _run_uris(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    import zenoh
-
     from plant_sim.uris.config import UrisConfig
     from plant_sim.uris.node import serve
-    from schemas import InvalidKeyError, validate_name
-    from sonqld.bus import zenoh_config
 
     try:
-        validate_name(args.robot, "robot")
         cfg = UrisConfig.from_file(args.config) if args.config else UrisConfig()
-    except (InvalidKeyError, ValidationError, OSError, ValueError) as exc:
+    except (ValidationError, OSError, ValueError) as exc:
         parser.error(str(exc))
-    if args.time_scale <= 0:
-        parser.error("--time-scale must be positive")
-    try:
-        conf = zenoh_config(args.zenoh_config, args.listen, args.connect)
-        asyncio.run(
-            serve(
-                args.robot,
-                cfg,
-                conf,
-                time_scale=None if args.lock_step else args.time_scale,
-                seed=args.seed,
-                realtime_priority=args.realtime_priority,
-                spin=args.spin,
-            )
-        )
-    except zenoh.ZError as exc:
-        logging.getLogger("plant_sim").error("zenoh: %s", exc)
-        return 1
-    return 0
+    return _serve(args, parser, lambda conf, clock: serve(args.robot, cfg, conf, **clock))
 
 
 def _mountain_car_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -106,33 +85,38 @@ def _network_and_clock(p: argparse.ArgumentParser) -> None:
 
 
 def _run_mountain_car(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from plant_sim.mountain_car_node import serve
+
+    return _serve(args, parser, lambda conf, clock: serve(args.robot, args.behavior, conf, **clock))
+
+
+def _serve(
+    args: argparse.Namespace,
+    parser: argparse.ArgumentParser,
+    node: Callable[[Any, dict[str, Any]], Coroutine[Any, Any, object]],
+) -> int:
+    """Check the names and the clock, open the network, run `node(conf, clock)` to the end."""
     import zenoh
 
-    from plant_sim.mountain_car_node import serve
     from schemas import InvalidKeyError, validate_name
     from sonqld.bus import zenoh_config
 
     try:
         validate_name(args.robot, "robot")
-        validate_name(args.behavior, "behavior")
+        if hasattr(args, "behavior"):  # the mountain car's: it runs the external behaviour
+            validate_name(args.behavior, "behavior")
     except InvalidKeyError as exc:
         parser.error(str(exc))
     if args.time_scale <= 0:
         parser.error("--time-scale must be positive")
+    clock = {
+        "time_scale": None if args.lock_step else args.time_scale,
+        "seed": args.seed,
+        "realtime_priority": args.realtime_priority,
+        "spin": args.spin,
+    }
     try:
-        conf = zenoh_config(args.zenoh_config, args.listen, args.connect)
-        clock = None if args.lock_step else args.time_scale
-        asyncio.run(
-            serve(
-                args.robot,
-                args.behavior,
-                conf,
-                time_scale=clock,
-                seed=args.seed,
-                realtime_priority=args.realtime_priority,
-                spin=args.spin,
-            )
-        )
+        asyncio.run(node(zenoh_config(args.zenoh_config, args.listen, args.connect), clock))
     except zenoh.ZError as exc:
         logging.getLogger("plant_sim").error("zenoh: %s", exc)
         return 1

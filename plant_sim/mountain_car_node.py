@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import os
 import signal
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ import numpy as np
 import zenoh
 
 from plant_sim import mountain_car as mc
+from plant_sim import run_at_fifo
 from schemas import (
     Action,
     BehaviourTopic,
@@ -148,11 +148,7 @@ async def serve(
         with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
             loop.call_soon_threadsafe(actions.put_nowait, action)
 
-    if realtime_priority is not None:  # before zenoh.open: its threads inherit it
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
-        except (OSError, AttributeError) as exc:
-            log.warning("SCHED_FIFO refused (%s): normal scheduling", exc)
+    run_at_fifo(realtime_priority, log)
     session = zenoh.open(conf)
     try:
         out = detected_publisher(

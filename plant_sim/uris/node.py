@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import os
 import signal
 import threading
 import time
@@ -33,6 +32,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from plant_sim import run_at_fifo
 from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.sim import Observation, UrisSim
 from schemas import (
@@ -240,11 +240,7 @@ async def serve(
         rejections.add(f"{cmd_key}:{reason}", detail)
 
     loop = asyncio.get_running_loop()
-    if realtime_priority is not None:  # before zenoh.open: its threads inherit it
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
-        except (OSError, AttributeError) as exc:
-            log.warning("SCHED_FIFO refused (%s): normal scheduling", exc)
+    run_at_fifo(realtime_priority, log)
     session = zenoh.open(conf)
     try:
         sensors = detected_publisher(session, plant_key(robot, PlantTopic.SENSORS))
