@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Self
 from pydantic import BaseModel, ConfigDict
 
 from schemas import WireMessage, validate_name
-from sonqld.core.config import RANGE_MARGIN
+from sonqld.core.config import within
 
 
 class Strict(BaseModel):
@@ -83,15 +83,11 @@ class DofSpec:
         self, state: Sequence[float] = (), reward: float | None = None, action: float | None = None
     ) -> bool:
         """Whether a value lies beyond its range by more than RANGE_MARGIN of the span (or is
-        NaN): what a plant cannot have measured."""
-        pairs = list(zip(state, self.state_low, self.state_high, strict=False))
-        if reward is not None:
-            pairs.append((reward, self.reward_low, self.reward_high))
-        if action is not None:
-            pairs.append((action, self.action_low, self.action_high))
-        return not all(
-            lo - RANGE_MARGIN * (hi - lo) <= x <= hi + RANGE_MARGIN * (hi - lo)
-            for x, lo, hi in pairs
+        NaN): what a plant cannot have measured (`sonqld.core.config.within`)."""
+        return not (
+            within(state, self.state_low, self.state_high)
+            and within(() if reward is None else (reward,), (self.reward_low,), (self.reward_high,))
+            and within(() if action is None else (action,), (self.action_low,), (self.action_high,))
         )
 
     def spaces(self) -> dict[str, Any]:

@@ -164,7 +164,6 @@ class Controller:
                 actions=sc.actions(),
                 scaled_actions=sc.scale_action(sc.actions()),
             )
-        self._limits = {d: (s.action_low, s.action_high) for d, s in behaviour.dofs.items()}
         self.reading_topic = behaviour.reading_key.rsplit("/", 1)[-1]
         """The reading key's last chunk, the prefix of its rejection counters (`sensors`)."""
         self.tick = 0
@@ -362,14 +361,17 @@ class Controller:
 
     def _command(self, setpoints: dict[str, float], stamp: float) -> WireMessage:
         """The command, every set-point clamped to its DOF's action range."""
-        limits, specs = self._limits, self.behaviour.dofs
+        specs = self.behaviour.dofs
         if not all(math.isfinite(v) for v in setpoints.values()):  # a behaviour's bug
             self.rejections["command:non_finite"] += 1
             setpoints = {
                 d: v if math.isfinite(v) else specs[d].safe_action for d, v in setpoints.items()
             }
         cmd = self.behaviour.command(
-            {str(d): min(max(v, limits[d][0]), limits[d][1]) for d, v in setpoints.items()},
+            {
+                str(d): min(max(v, specs[d].action_low), specs[d].action_high)
+                for d, v in setpoints.items()
+            },
             self.command_seq,
             stamp,
             self.cfg.daemon.command_ttl * self.cfg.sample_time,

@@ -103,8 +103,7 @@ class StreamLearner:
         config = self.sonql.config
         if len(sample.state) != config.state_dim:
             return "state_size"
-        bad = config.out_of_range(sample.state, sample.action, sample.reward, sample.next_state)
-        if bad is not None:
+        if config.out_of_range(sample.state, sample.action, sample.reward, sample.next_state):
             return "out_of_range"
         folded: list[Transition] = []
         if source != self.source:

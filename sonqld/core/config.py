@@ -22,6 +22,15 @@ RANGE_MARGIN = 0.1
 little (noise, a velocity estimated from clipped positions); further is a broken peer."""
 
 
+def within(values: Sequence[float], lows: Sequence[float], highs: Sequence[float]) -> bool:
+    """Whether each value lies in its [low, high] widened by RANGE_MARGIN of the span on both
+    sides (a NaN never does)."""
+    return all(
+        lo - RANGE_MARGIN * (hi - lo) <= x <= hi + RANGE_MARGIN * (hi - lo)
+        for x, lo, hi in zip(values, lows, highs, strict=False)
+    )
+
+
 class LearningSettings(BaseModel):
     """How one stream learns: network, discount, exploration, database and update rule.
 
@@ -159,24 +168,16 @@ class SONQLConfig(LearningSettings):
         action: float | None = None,
         reward: float | None = None,
         next_state: Sequence[float] = (),
-    ) -> str | None:
-        """The first of the given values beyond its range by more than RANGE_MARGIN of the
-        span (`state[1]`, `action`, ...), or None. Finite but absurd values from a buggy or
-        hostile peer stop here, before the scalings and the network."""
-        checks = [
-            ("state", state, self.state_low, self.state_high),
-            ("next_state", next_state, self.state_low, self.state_high),
-        ]
-        if action is not None:
-            checks.append(("action", (action,), (self.action_low,), (self.action_high,)))
-        if reward is not None:
-            checks.append(("reward", (reward,), (self.reward_low,), (self.reward_high,)))
-        for name, values, lows, highs in checks:
-            for i, (x, lo, hi) in enumerate(zip(values, lows, highs, strict=False)):
-                slack = RANGE_MARGIN * (hi - lo)
-                if not lo - slack <= x <= hi + slack:  # NaN fails too
-                    return f"{name}[{i}]" if len(lows) > 1 else name
-        return None
+    ) -> bool:
+        """Whether any given value lies beyond its range by more than RANGE_MARGIN of the span
+        (`within`). Finite but absurd values from a buggy or hostile peer stop here, before the
+        scalings and the network."""
+        return not (
+            within(state, self.state_low, self.state_high)
+            and within(next_state, self.state_low, self.state_high)
+            and within(() if action is None else (action,), (self.action_low,), (self.action_high,))
+            and within(() if reward is None else (reward,), (self.reward_low,), (self.reward_high,))
+        )
 
     @property
     def q_bound(self) -> float:
