@@ -13,6 +13,7 @@ import sys
 import textwrap
 from contextlib import ExitStack
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -265,13 +266,12 @@ def test_a_behaviour_from_another_package_is_learnt_by_the_unchanged_daemon_and_
     assert result["greedy"] > result["random"] + 0.5, result
 
 
-def test_the_mountain_car_over_zenoh_in_lock_step_is_the_in_process_run_bit_for_bit(
-    tmp_path: Path,
-) -> None:
-    out = tmp_path / "demo"
-    argv = [*SONQLD, "demo", "--plant", "mountain-car", "--lock-step", "1", "--ticks", "400"]
+def mountain_car_demo(out: Path, *clock_and_seed: str) -> dict[str, Any]:
+    """`sonqld demo --plant mountain-car --ticks 400` with the given clock and seed: its
+    summary.json."""
+    argv = [*SONQLD, "demo", "--plant", "mountain-car", "--ticks", "400", *clock_and_seed]
     done = subprocess.run(
-        [*argv, "--seed", "3", "--out", str(out)],
+        [*argv, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=WAIT_S,
@@ -279,7 +279,15 @@ def test_the_mountain_car_over_zenoh_in_lock_step_is_the_in_process_run_bit_for_
         start_new_session=True,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
+    summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    return summary
+
+
+def test_the_mountain_car_over_zenoh_in_lock_step_is_the_in_process_run_bit_for_bit(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "demo"
+    summary = mountain_car_demo(out, "--lock-step", "1", "--seed", "3")
     curve = summary["reward_curve"]["force"]
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
     plant = MountainCarPlant()
@@ -367,18 +375,7 @@ def test_stale_readings_give_each_dofs_safe_action() -> None:
 
 
 def test_the_mountain_car_over_zenoh_in_scaled_time_keeps_its_ticks(tmp_path: Path) -> None:
-    out = tmp_path / "demo"
-    argv = [*SONQLD, "demo", "--plant", "mountain-car", "--time-scale", "20", "--ticks", "400"]
-    done = subprocess.run(
-        [*argv, "--seed", "0", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=WAIT_S,
-        check=False,
-        start_new_session=True,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
+    summary = mountain_car_demo(tmp_path / "demo", "--time-scale", "20", "--seed", "0")
     assert summary["clock"] == "time scale 20" and summary["ticks"] >= 400
     assert summary["realtime"]["reading_to_command"]["n"] >= 390
     assert summary["weights_version"]["force"] >= 300  # the learner kept up (1 sweep a sample)
