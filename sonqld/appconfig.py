@@ -100,6 +100,12 @@ class LearnerConfig(Strict):
         description="exactly this many sweeps per received sample (weights no more often "
         "than publish_period); None: sweep continuously with all spare CPU",
     )
+    pool: Literal["robot", "fleet"] = Field(
+        "robot",
+        description="robot: one database and network per stream (robot, behaviour, DOF); "
+        "fleet: one per behaviour and DOF, fed by every robot that learns it with the same "
+        "settings, its weights going back to all of them",
+    )
     publish_period: float = Field(0.1, ge=0, description="wall s between weight publications")
     stats_period: float = Field(1.0, gt=0, description="wall s between learner stats")
     device: str = Field("cpu", description="torch device, e.g. cuda or cuda:1")

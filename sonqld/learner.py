@@ -1,7 +1,9 @@
 """`sonqld learn`: the learner process, a thin Zenoh adapter around `learning.StreamLearner`.
 
 It subscribes to the samples key expression (wildcards serve several DOFs and robots), keeps
-one database and network per stream it hears, and sweeps them in its main thread:
+one database and network per stream it hears (`pool = "robot"`), or per behaviour and DOF
+across the robots that learn it with the same settings (`pool = "fleet"`: shared learning,
+the weights going to each of them), and sweeps them in its main thread:
 - free-running (default): one sweep per stream round-robin, as fast as the CPU the control
   loop leaves allows; weights at once after a stream's first sweep, then no more often than
   `publish_period`;
@@ -60,8 +62,9 @@ from sonqld import admin, bus, identity
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
 from sonqld.core import LearningSettings, SONQLConfig
+from sonqld.core.returns import NStepFolder
 from sonqld.identity import Follower, Gate, source_of
-from sonqld.learning import StreamLearner, stream_seed
+from sonqld.learning import Feed, StreamLearner, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
 
@@ -70,10 +73,27 @@ log = logging.getLogger("sonqld.learner")
 
 @dataclass
 class _Stream:
+    """One robot's stream: where its weights and stats go, and the learning it feeds."""
+
     sid: StreamId
-    learner: StreamLearner
+    learning: _Learning
     weights: zenoh.ext.AdvancedPublisher
     stats: zenoh.Publisher
+
+    @property
+    def feed(self) -> str:
+        """Its feed into the learning's database: its robot in a pool, else the only one."""
+        return self.sid.robot if self.learning.pooled else ""
+
+
+@dataclass
+class _Learning:
+    """A database and network that is swept: one stream's, or a fleet's pool."""
+
+    learner: StreamLearner
+    pooled: bool
+    streams: dict[str, _Stream] = field(default_factory=dict)
+    """The streams that feed it (samples key → stream), in the order first heard."""
     last_publish: float | None = None
     """When weights last went out (monotonic); None before the first publication."""
     sweeps: int = 0
@@ -113,6 +133,7 @@ class Learner:
     """Per stream (`sonql/R/B/D`), the daemon listened to (`sonqld.identity`)."""
     wake: threading.Event = field(default_factory=threading.Event)
     streams: dict[str, _Stream] = field(default_factory=dict)
+    """Per samples key, the stream (several share a learning in a pool)."""
     rejections: Rejections = field(default_factory=lambda: Rejections(log))
     tokens: dict[str, zenoh.LivelinessToken] = field(default_factory=dict)
     store: CheckpointStore | None = None
@@ -196,11 +217,41 @@ class Learner:
             "zenoh lost %d samples from %s for good (backlog overflow)", miss.nb, miss.source
         )
 
+    def learnings(self) -> list[_Learning]:
+        """What is swept: each stream's learning once, in the order first heard."""
+        return list({id(s.learning): s.learning for s in self.streams.values()}.values())
+
+    def _learning(self, sid: StreamId, key: str, config: SONQLConfig) -> _Learning:
+        """A new learning for stream `key`; in a fleet pool, the pool of its behaviour and
+        DOF that learns the same settings, if there is one (seeded by the pool, not by
+        whichever robot came first)."""
+        if self.cfg.learner.pool == "robot":
+            return _Learning(self._new_learner(sid, key, config, False), False)
+        for learning in self.learnings():
+            first = next(iter(learning.streams.values()), None)
+            if (
+                learning.pooled
+                and first is not None
+                and (first.sid.behavior, first.sid.dof) == (sid.behavior, sid.dof)
+                and same_learning(learning.learner.sonql.config, config)
+            ):
+                return learning
+        return _Learning(self._new_learner(sid, key, config, True), True)
+
+    def _new_learner(
+        self, sid: StreamId, key: str, config: SONQLConfig, pooled: bool
+    ) -> StreamLearner:
+        """A fresh database and network, seeded by its stream, or by its pool (not by
+        whichever robot came first)."""
+        name = f"sonql/*/{sid.behavior}/{sid.dof}/samples" if pooled else key
+        make = self.cfg.learner
+        return StreamLearner(config, stream_seed(make.seed, name), make.device)
+
     def _stream(self, key: str, config: SONQLConfig) -> _Stream | None:
         """The stream of samples `key`, built for `config` if it is new; None if this
         learner cannot run it (said and counted)."""
         old = self.streams.get(key)
-        if old is not None and same_learning(old.learner.sonql.config, config):
+        if old is not None and same_learning(old.learning.learner.sonql.config, config):
             return old
         try:
             sid, _ = parse_stream_key(key)
@@ -211,23 +262,29 @@ class Learner:
         if why is not None:
             self.rejections.add(f"{key}:unsupported_spec", why)
             return None
-        learner = StreamLearner(
-            config, stream_seed(self.cfg.learner.seed, key), self.cfg.learner.device
-        )
         if old is not None:
             log.error("%s: its daemon now learns other settings: starting it afresh", key)
             self.rejections.add(f"{key}:spec_changed")
-            self.streams[key] = _Stream(sid, learner, old.weights, old.stats)
-            return self.streams[key]
+            del old.learning.streams[key]  # a pool it leaves goes on for the others
+            old.learning = self._learning(sid, key, config)
+            old.learning.streams[key] = old
+            return old
+        learning = self._learning(sid, key, config)
         stream = _Stream(
             sid=sid,
-            learner=learner,
+            learning=learning,
             weights=bus.latest_publisher(self.session, stream_key(sid, StreamTopic.WEIGHTS)),
             stats=self.session.declare_publisher(stream_key(sid, StreamTopic.LEARNER_STATS)),
         )
+        learning.streams[key] = stream
         self.streams[key] = stream
         self._declare_alive(sid.robot)
-        log.info("learning %s: %s", key, config.model_dump_json())
+        log.info(
+            "learning %s%s: %s",
+            key,
+            f" in a pool of {len(learning.streams)}" if learning.pooled else "",
+            config.model_dump_json(),
+        )
         return stream
 
     def _take_specs(self) -> None:
@@ -247,17 +304,21 @@ class Learner:
                 alive_key(robot, "learner")
             )
 
-    def _publish(self, s: _Stream) -> None:
+    def _publish(self, s: _Learning) -> None:
+        """The learning's next weights to each stream it serves."""
         try:
-            msg = s.learner.weights()
+            msgs = s.learner.publication([m.feed for m in s.streams.values()])
         except ValueError as exc:  # unreachable after `sweep`'s guard: never crash on it
-            self.rejections.add(f"{s.sid.robot}/{s.sid.dof}:unpublishable", str(exc)[:200])
+            for key in s.streams:
+                self.rejections.add(f"{key}:unpublishable", str(exc)[:200])
         else:
-            s.weights.put(encode(msg), attachment=bus.wall_stamp())
+            stamp = bus.wall_stamp()
+            for m in s.streams.values():
+                m.weights.put(encode(msgs[m.feed]), attachment=stamp)
         s.last_publish = time.monotonic()
         s.unpublished = False
 
-    def _publish_if_due(self, s: _Stream) -> None:
+    def _publish_if_due(self, s: _Learning) -> None:
         """Publish the first weights at once, later ones `publish_period` apart."""
         period = self.cfg.learner.publish_period
         if s.last_publish is None or time.monotonic() - s.last_publish >= period:
@@ -267,7 +328,7 @@ class Learner:
         """K sweeps per sample: publish what the last samples taught once it is due; returns
         the seconds until the next such publication (inf if nothing waits)."""
         period, due_in = self.cfg.learner.publish_period, math.inf
-        for s in self.streams.values():
+        for s in self.learnings():
             if s.unpublished:
                 self._publish_if_due(s)
             if s.unpublished and s.last_publish is not None:
@@ -289,18 +350,19 @@ class Learner:
                 else:
                     self.rejections.add(f"{key}:unsupported_spec", f"seq {sample.seq}")
                 continue
-            why = s.learner.take(sample, source)
+            learning = s.learning
+            why = learning.learner.take(sample, source, s.feed)
             if why is not None:
                 self.rejections.add(f"{key}:{why}", f"seq {sample.seq}")
                 continue
-            if lock_step is not None and not s.paused:
+            if lock_step is not None and not learning.paused:
                 for _ in range(lock_step):
-                    self._sweep(key, s)
-                s.sweeps += lock_step
-                s.unpublished = True
-                self._publish_if_due(s)
+                    self._sweep(key, learning)
+                learning.sweeps += lock_step
+                learning.unpublished = True
+                self._publish_if_due(learning)
 
-    def _sweep(self, key: str, s: _Stream) -> None:
+    def _sweep(self, key: str, s: _Learning) -> None:
         """One sweep; one that went non-finite was undone by the stream: say so, count it."""
         dropped = s.learner.dropped
         if s.learner.sweep() is None:
@@ -313,18 +375,20 @@ class Learner:
     def _sweep_all(self) -> bool:
         """One sweep per stream with samples; publish what is due. False if nothing to do."""
         worked = False
-        for key, s in self.streams.items():
+        for s in self.learnings():
             if s.learner.db_size == 0 or s.paused:
                 continue
-            self._sweep(key, s)
+            self._sweep(next(iter(s.streams)), s)
             s.sweeps += 1
             worked = True
             self._publish_if_due(s)
         return worked
 
     def _stats(self, elapsed: float) -> None:
-        for s in self.streams.values():
-            s.stats.put(encode(s.learner.stats(s.sweeps / elapsed if elapsed > 0 else 0.0)))
+        for s in self.learnings():
+            msg = encode(s.learner.stats(s.sweeps / elapsed if elapsed > 0 else 0.0))
+            for m in s.streams.values():
+                m.stats.put(msg)
             s.sweeps = 0
 
     # -- persistence ----------------------------------------------------------------------
@@ -333,8 +397,11 @@ class Learner:
         """Write the whole state as the next generation; None without a store."""
         if self.store is None:
             return None
-        payload: dict[str, Any] = {"streams": list(self.streams)}
-        for i, s in enumerate(self.streams.values()):
+        learnings = self.learnings()
+        payload: dict[str, Any] = {
+            "learnings": [{"pooled": s.pooled, "streams": list(s.streams)} for s in learnings]
+        }
+        for i, s in enumerate(learnings):
             payload |= s.learner.snapshot(f"s{i}/")
         self.checkpoint_path = self.store.save(payload)
         log.debug("checkpoint %s", self.checkpoint_path)
@@ -356,53 +423,60 @@ class Learner:
             log.error(
                 "checkpoint %s is damaged (%s): using an older generation", bad.path, bad.reason
             )
-        for i, key in enumerate(loaded.payload["streams"]):
+        payload = loaded.payload
+        groups = payload.get("learnings") or [  # before pools: one learning per stream
+            {"pooled": False, "streams": [key]} for key in payload["streams"]
+        ]
+        pooled = self.cfg.learner.pool == "fleet"
+        for i, group in enumerate(groups):
+            keys = group["streams"]
             try:
-                config = SONQLConfig.model_validate(loaded.payload[f"s{i}/meta"]["config"])
+                config = SONQLConfig.model_validate(payload[f"s{i}/meta"]["config"])
             except (KeyError, ValueError) as exc:
                 log.error(
-                    "checkpoint %s: stream %s has no usable spec (%s): dropped",
-                    loaded.path,
-                    key,
-                    exc,
+                    "checkpoint %s: %s have no usable spec (%s): dropped", loaded.path, keys, exc
                 )
                 continue
-            s = self._stream(key, config)
-            if s is None:
-                log.error("checkpoint %s: stream %s cannot run here: dropped", loaded.path, key)
+            if group["pooled"] != pooled:
+                log.error(
+                    "checkpoint %s: %s learnt %s, this learner's pool is %r: starting afresh",
+                    loaded.path,
+                    keys,
+                    "pooled" if group["pooled"] else "per robot",
+                    self.cfg.learner.pool,
+                )
                 continue
+            members = [s for s in map(lambda k: self._stream(k, config), keys) if s is not None]
+            if not members:
+                log.error("checkpoint %s: %s cannot run here: dropped", loaded.path, keys)
+                continue
+            learning = members[0].learning
             try:
-                s.learner.restore(loaded.payload, f"s{i}/")
+                learning.learner.restore(payload, f"s{i}/")
             except (KeyError, ValueError, RuntimeError, TypeError) as exc:
                 log.error(
-                    "checkpoint %s: stream %s does not fit this config (%s): from scratch",
+                    "checkpoint %s: %s do not fit this config (%s): from scratch",
                     loaded.path,
-                    key,
+                    keys,
                     exc,
                 )
-                self.streams[key] = _Stream(
-                    sid=s.sid,
-                    learner=StreamLearner(
-                        s.learner.sonql.config,
-                        stream_seed(self.cfg.learner.seed, key),
-                        self.cfg.learner.device,
-                    ),
-                    weights=s.weights,
-                    stats=s.stats,
-                )
+                learning.learner = self._new_learner(members[0].sid, keys[0], config, pooled)
                 continue
-            ln = s.learner
-            if ln.source:  # its daemon's history resumes the stream, not whoever speaks first
-                follower = Follower(need_token=True, followed=ln.source)
-                self.daemons[key.rsplit("/", 1)[0]] = Gate(follower)
+            ln = learning.learner
+            for m in members:
+                feed = ln.feeds.get(m.feed)
+                if feed is not None and feed.source:  # its daemon's history resumes it
+                    follower = Follower(need_token=True, followed=feed.source)
+                    self.daemons[stream_key(m.sid, StreamTopic.SAMPLES).rsplit("/", 1)[0]] = Gate(
+                        follower
+                    )
             log.info(
-                "restored %s from %s: %d samples received, db %d, weights v%d, next seq %s",
-                key,
+                "restored %s from %s: %d samples received, db %d, weights v%d",
+                keys,
                 loaded.path.name,
                 ln.received,
                 ln.db_size,
                 ln.version,
-                ln.next_seq,
             )
         self.checkpoint_path = loaded.path
 
@@ -444,9 +518,13 @@ class Learner:
                 message = f"checkpoint {path}" if path else "no checkpoint directory configured"
             for sid, key in call.targets:
                 s = self.streams.get(stream_key(sid, StreamTopic.SAMPLES))
-                if s is not None and command in ("pause", "resume"):
-                    s.paused = command == "pause"
-                    log.info("%s: learning %s (admin)", key, "paused" if s.paused else "resumed")
+                if s is not None and command in ("pause", "resume"):  # a pool: all its robots
+                    s.learning.paused = command == "pause"
+                    log.info(
+                        "%s: learning %s (admin)",
+                        key,
+                        "paused" if s.learning.paused else "resumed",
+                    )
                 ok = command != "checkpoint" or self.store is not None
                 call.replies.append(
                     (key, AdminReply(ok=ok, message=message, status=self._status(sid, s)))
@@ -465,14 +543,16 @@ class Learner:
             "rejections": self.rejections.summary(),
             "last_reload": self.last_reload,
         }
-        if s is not None:
-            ln = s.learner
+        if s is not None:  # the robot's own counts; the database's, a pool's in a fleet
+            ln = s.learning.learner
+            feed = ln.feeds.get(s.feed) or Feed(NStepFolder(1, 1.0))  # none yet: zeros
             out |= {
-                "paused": s.paused,
+                "paused": s.learning.paused,
+                "pool": len(s.learning.streams),
                 "db_size": ln.db_size,
-                "samples_received": ln.received,
-                "samples_missed": ln.missed,
-                "next_seq": ln.next_seq,
+                "samples_received": feed.received,
+                "samples_missed": feed.missed,
+                "next_seq": feed.next_seq,
                 "weights_version": ln.version,
                 "iterations": ln.sonql.iterations,
                 "td_loss": ln.td_loss,
@@ -637,6 +717,9 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         session.close()
     log.info(
         "learner down: %s",
-        {k: (s.learner.received, s.learner.db_size) for k, s in learner.streams.items()},
+        {
+            k: (s.learning.learner.feed(s.feed).received, s.learning.learner.db_size)
+            for k, s in learner.streams.items()
+        },
     )
     return 0

@@ -1,7 +1,8 @@
 """The learner's per-stream state, pure: samples in, sweeps, versioned weights out. No I/O.
 
-`sonqld.learner` runs one `StreamLearner` per samples stream it hears; `sonqld.episode` runs
-the same object in-process for benchmarks and as the reference a Zenoh lock-step run must
+`sonqld.learner` runs one `StreamLearner` per samples stream it hears, or one per behaviour
+and DOF for a fleet that pools its experience (each robot one `Feed` into it); `sonqld.episode`
+runs the same object in-process for benchmarks and as the reference a Zenoh lock-step run must
 reproduce bit for bit.
 """
 
@@ -62,20 +63,50 @@ class GoodState:
         db.changes += 1  # the cached views of the stored samples are stale
 
 
+@dataclasses.dataclass
+class Feed:
+    """One robot's samples into a database: its sequence count, n-step fold and latest stamp.
+    A stream has one; a pooled database one per robot, so seq gaps, replays and n-step
+    returns never mix two robots."""
+
+    folder: NStepFolder
+    source: str | None = None
+    """The publisher (Zenoh source id) `next_seq` counts for; None before the first sample."""
+    next_seq: int | None = None
+    received: int = 0
+    missed: int = 0
+    stamp: float = 0.0
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "source": self.source,
+            "next_seq": self.next_seq,
+            "received": self.received,
+            "missed": self.missed,
+            "stamp": self.stamp,
+            "pending": [dataclasses.asdict(t) for t in self.folder.pending],
+        }
+
+    def load(self, meta: dict[str, Any]) -> None:
+        self.source, self.next_seq = meta["source"], meta["next_seq"]
+        self.received, self.missed = int(meta["received"]), int(meta["missed"])
+        self.stamp = float(meta["stamp"])
+        pending = [
+            Transition(**t | {"state": tuple(t["state"]), "next_state": tuple(t["next_state"])})
+            for t in meta.get("pending", [])
+        ]  # the newest n - 1: a checkpoint taken with a longer n_step may hold more
+        self.folder.pending = deque(pending[len(pending) - self.folder.n + 1 :])
+
+
 class StreamLearner:
-    """The sample database and network of one (robot, behaviour, DOF) stream."""
+    """The sample database and network of one (robot, behaviour, DOF) stream, or of one
+    (behaviour, DOF) that several robots feed (`feed`: the robot's name)."""
 
     def __init__(self, config: SONQLConfig, seed: int, device: str = "cpu") -> None:
         self.sonql = SONQL(config, n_nets=1, seed=seed, device=torch.device(device))
-        self.folder = NStepFolder(config.n_step, config.gamma)
-        self.received = 0
-        self.missed = 0
-        self.next_seq: int | None = None
-        self.stamp = 0.0
+        self.feeds: dict[str, Feed] = {}
         self.version = 0
         self.td_loss: float | None = None
-        self.source: str | None = None
-        """The publisher (Zenoh source id) `next_seq` counts for; None before the first sample."""
         self.diverged = 0
         """Sweeps undone because they left a non-finite number."""
         self.dropped = 0
@@ -85,39 +116,60 @@ class StreamLearner:
         self._fresh = 0
         """Samples stored since the last good sweep."""
 
+    def feed(self, name: str = "") -> Feed:
+        """The feed called `name`, new if it is the first sample from it."""
+        feed = self.feeds.get(name)
+        if feed is None:
+            config = self.sonql.config
+            feed = self.feeds[name] = Feed(NStepFolder(config.n_step, config.gamma))
+        return feed
+
+    @property
+    def received(self) -> int:
+        return sum(f.received for f in self.feeds.values())
+
+    @property
+    def missed(self) -> int:
+        return sum(f.missed for f in self.feeds.values())
+
+    @property
+    def stamp(self) -> float:
+        return max((f.stamp for f in self.feeds.values()), default=0.0)
+
     def add(self, sample: LearningSample) -> bool:
         """Store one sample; False (ignored) if `take` refused it."""
         return self.take(sample) is None
 
-    def take(self, sample: LearningSample, source: str = "") -> str | None:
-        """Store `sample` from `source`; None, or why it was dropped.
+    def take(self, sample: LearningSample, source: str = "", feed: str = "") -> str | None:
+        """Store `sample` from `source` into `feed`; None, or why it was dropped.
 
-        Sequence numbers count per source: a repeat or an older one is `replayed` (history
-        re-delivers what a checkpoint already holds), a gap adds to `missed`. Which source
-        may feed the stream is the caller's to decide (`sonqld.identity.Follower`): another
-        one starts a new count (a restarted daemon's `seq` starts again at 0). Values beyond
-        the stream's ranges (`SONQLConfig.out_of_range`) are `out_of_range`. With n-step
-        returns the sample is folded with the ones before it (`returns`); a gap or a new
-        source ends the fold.
+        Sequence numbers count per feed and source: a repeat or an older one is `replayed`
+        (history re-delivers what a checkpoint already holds), a gap adds to `missed`. Which
+        source may feed the stream is the caller's to decide (`sonqld.identity.Follower`):
+        another one starts a new count (a restarted daemon's `seq` starts again at 0). Values
+        beyond the stream's ranges (`SONQLConfig.out_of_range`) are `out_of_range`. With
+        n-step returns the sample is folded with the ones before it of the same feed
+        (`returns`); a gap or a new source ends the fold.
         """
         config = self.sonql.config
         if len(sample.state) != config.state_dim:
             return "state_size"
         if config.out_of_range(sample.state, sample.action, sample.reward, sample.next_state):
             return "out_of_range"
+        f = self.feed(feed)
         folded: list[Transition] = []
-        if source != self.source:
-            self.source, self.next_seq = source, None
-            folded += self.folder.flush()
-        if self.next_seq is not None and sample.seq < self.next_seq:
+        if source != f.source:
+            f.source, f.next_seq = source, None
+            folded += f.folder.flush()
+        if f.next_seq is not None and sample.seq < f.next_seq:
             return "replayed"
-        if self.next_seq is not None and sample.seq > self.next_seq:
-            self.missed += sample.seq - self.next_seq
-            folded += self.folder.flush()
-        self.next_seq = sample.seq + 1
-        self.received += 1
-        self.stamp = max(self.stamp, sample.stamp)
-        folded += self.folder.push(
+        if f.next_seq is not None and sample.seq > f.next_seq:
+            f.missed += sample.seq - f.next_seq
+            folded += f.folder.flush()
+        f.next_seq = sample.seq + 1
+        f.received += 1
+        f.stamp = max(f.stamp, sample.stamp)
+        folded += f.folder.push(
             Transition(
                 tuple(sample.state),
                 sample.action,
@@ -166,14 +218,24 @@ class StreamLearner:
 
     def weights(self) -> Weights:
         """The greedy network as the next version of the stream's weights."""
+        return self.publication([""])[""]
+
+    def publication(self, feeds: list[str]) -> dict[str, Weights]:
+        """The greedy network as the next version, once per feed: each stamped with its own
+        feed's newest sample (what a lock-step daemon waits for), the version shared."""
         self.version += 1
-        return Weights.from_arrays(
-            select(self.sonql.greedy_layers(), 0),
-            version=self.version,
-            stamp=self.stamp,
-            samples_seen=self.received,
-            db_size=self.db_size,
-        )
+        layers = select(self.sonql.greedy_layers(), 0)
+        received, size = self.received, self.db_size
+        return {
+            name: Weights.from_arrays(
+                layers,
+                version=self.version,
+                stamp=self.feeds[name].stamp if name in self.feeds else self.stamp,
+                samples_seen=received,
+                db_size=size,
+            )
+            for name in feeds
+        }
 
     def stats(self, sweeps_per_s: float) -> LearnerStats:
         return LearnerStats(
@@ -199,21 +261,17 @@ class StreamLearner:
             "used": db.used,
             "iterations": q.iterations,
             "rng": q.rng.bit_generator.state,
-            "received": self.received,
-            "missed": self.missed,
-            "next_seq": self.next_seq,
-            "source": self.source,
-            "stamp": self.stamp,
+            "feeds": {name: f.state() for name, f in self.feeds.items()},
             "version": self.version,
             "td_loss": self.td_loss,
             "epsilon": q.config.epsilon,
-            "pending": [dataclasses.asdict(t) for t in self.folder.pending],
         }
         return out
 
     def restore(self, payload: dict[str, Any], prefix: str) -> None:
         """Load a `snapshot` into this freshly built learner (before any sweep); the caller
-        follows the checkpointed publisher (`source`) first, so its history resumes the stream."""
+        follows each feed's checkpointed publisher (`source`) first, so its history resumes
+        the stream."""
         q, db = self.sonql, self.sonql.db
         meta = payload[f"{prefix}meta"]
         for name in SampleDatabase.ARRAYS:
@@ -232,16 +290,8 @@ class StreamLearner:
         q.updates = payload[f"{prefix}updates"]
         q.iterations = int(meta["iterations"])
         q.rng.bit_generator.state = meta["rng"]
-        self.received, self.missed = int(meta["received"]), int(meta["missed"])
-        self.next_seq, self.source = meta["next_seq"], meta["source"]
-        self.stamp, self.version, self.td_loss = (
-            meta["stamp"],
-            int(meta["version"]),
-            meta["td_loss"],
-        )
-        pending = [
-            Transition(**t | {"state": tuple(t["state"]), "next_state": tuple(t["next_state"])})
-            for t in meta.get("pending", [])
-        ]  # the newest n - 1: a checkpoint taken with a longer n_step may hold more
-        self.folder.pending = deque(pending[len(pending) - self.folder.n + 1 :])
+        feeds = meta.get("feeds") or {"": meta}  # before pooling: one feed, its fields in meta
+        for name, state in feeds.items():
+            self.feed(name).load(state)
+        self.version, self.td_loss = int(meta["version"]), meta["td_loss"]
         self._good.keep(self.sonql)

@@ -114,7 +114,7 @@ def test_snapshot_restores_bit_for_bit_and_learning_goes_on_identically(tmp_path
     assert b.weights().version == a.weights().version == 2
     c = learner()
     c.restore(loaded.payload, "s0/")
-    assert c.source == "pub-a" and c.take(sample(299), "pub-a") == "replayed"
+    assert c.feed().source == "pub-a" and c.take(sample(299), "pub-a") == "replayed"
 
 
 def test_seq_counts_per_source_and_values_beyond_the_ranges_are_refused() -> None:
@@ -164,3 +164,28 @@ def test_k_sweeps_per_sample_publish_at_once_then_per_period_and_the_last_sample
     assert versions == sorted(set(versions))
     assert all(b - a > 0.4 for a, b in pairwise(arrivals)), arrivals
     assert len(got) <= 3, stamps
+
+
+def test_a_pool_counts_each_robots_sequence_apart_and_stamps_each_robots_weights() -> None:
+    """Shared learning: one database, a feed per robot; seq gaps, replays and n-step folds
+    are per robot, and each robot's weights carry its own newest sample's stamp."""
+    config = sonql_config(Dof.YAW).model_copy(update={"n_step": 2})
+    ln = StreamLearner(config, seed=3)
+    assert ln.take(sample(0), "a", "r0") is None and ln.take(sample(0), "b", "r1") is None
+    assert ln.take(sample(1), "a", "r0") is None
+    assert ln.take(sample(0), "b", "r1") == "replayed"  # r1's count, not r0's
+    assert ln.take(sample(5), "b", "r1") is None
+    assert (ln.feeds["r0"].missed, ln.feeds["r1"].missed, ln.missed) == (0, 4, 4)
+    assert ln.received == 4 and ln.db_size == 1  # r0's 0→1 folded; r1's fold broken by the gap
+    assert [t.seq for t in ln.feeds["r1"].folder.pending] == [5]
+    w = ln.publication(["r0", "r1"])
+    assert (w["r0"].stamp, w["r1"].stamp) == (0.3 * 1, 0.3 * 5)
+    assert w["r0"].version == w["r1"].version == 1 and encode(w["r0"]) != encode(
+        w["r1"]
+    )  # only the stamps differ
+    assert w["r0"].layers == w["r1"].layers
+    restored = StreamLearner(config, seed=3)
+    restored.restore(ln.snapshot("s0/"), "s0/")
+    assert {n: f.state() for n, f in restored.feeds.items()} == {
+        n: f.state() for n, f in ln.feeds.items()
+    }

@@ -153,7 +153,7 @@ def test_the_learner_folds_what_the_daemon_executed_and_breaks_at_skips_and_gaps
     ln.add(sample(4, 0.6, 0.7))  # seq 3 never came: a gap, though the state continues
     db = ln.sonql.db
     assert db.steps[0, : db.used][db.valid[0, : db.used]].tolist() == [2, 1, 1]
-    assert ln.missed == 1 and [t.seq for t in ln.folder.pending] == [4]
+    assert ln.missed == 1 and [t.seq for t in ln.feed().folder.pending] == [4]
 
 
 def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
@@ -163,7 +163,7 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     a = StreamLearner(cfg, seed=3)
     for i in range(4):
         a.take(sample(i, 0.1 * i, 0.1 * (i + 1)), source="pub")
-    pending = list(a.folder.pending)
+    pending = list(a.feed().folder.pending)
     assert len(pending) == 2
     store = CheckpointStore(tmp_path, keep=1)
     store.save({"streams": ["k"], **a.snapshot("s0/")})
@@ -171,7 +171,7 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     assert loaded is not None
     b = StreamLearner(cfg, seed=3)
     b.restore(loaded.payload, "s0/")
-    assert list(b.folder.pending) == pending
+    assert list(b.feed().folder.pending) == pending
     for ln in (a, b):
         ln.take(sample(4, 0.4, 0.5), source="pub")
         ln.sweep()
@@ -180,4 +180,4 @@ def test_a_restored_learner_finishes_the_folds_the_checkpoint_left_pending(
     np.testing.assert_array_equal(b.sonql.weights[0].numpy(), a.sonql.weights[0].numpy())
     shorter = StreamLearner(sonql_config("yaw", n_step=2, density=1e-3), seed=3)
     shorter.restore(loaded.payload, "s0/")
-    assert list(shorter.folder.pending) == pending[-1:]  # the newest n - 1 of them
+    assert list(shorter.feed().folder.pending) == pending[-1:]  # the newest n - 1 of them
