@@ -5,8 +5,10 @@ with the benchmark's evaluation phases, timed; and the figures the target asks o
         [--override '{"td_clip": null, "learning_rate": 8e-4}']
 
 Runs `sonql_d470` of `sonqld bench mountain-car` alone (the same call, so the same per-trial
-results for the same seed) and prints its wall time, the 10k-start mean ± std, median, worst
-trial and how many trials end above 60. `--override` changes fields of the benchmark's
+results for the same seed) and prints its wall time, the headline (each trial's final policy on
+its own 100,000 fresh starts: mean ± standard error over trials, std, median, worst, trials
+above 55 and 60) and the same figures on the 10k fixed starts (for paired differences).
+`--override` changes fields of the benchmark's
 `SONQLConfig` (the variants docs/results.md compares).
 """
 
@@ -35,14 +37,20 @@ def main() -> None:
         config, args.trials, args.iterations, args.seed, eval_every=args.iterations // 20
     )
     wall = time.perf_counter() - start
-    final = np.asarray(run.final_10k)
     print(
         f"{args.trials} trials x {args.iterations} iterations, seed {args.seed}"
         f"{' ' + json.dumps(args.override) if args.override else ''}: {wall:.1f} s wall"
     )
+    s = run.summary()
     print(
-        f"10k starts: {final.mean():.2f} ± {final.std():.2f}, median {np.median(final):.2f}, "
-        f"worst {final.max():.1f}, above 60: {int((final > 60).sum())}; "
+        f"fresh starts ({s['fresh_episodes']} a trial): {s['mean']:.2f} ± {s['std_error']:.2f} "
+        f"(standard error), std {s['std']:.2f}, median {s['median']:.2f}, worst {s['worst']:.1f}, "
+        f"above 55: {s['trials_above_55']}, above 60: {s['trials_above_60']}"
+    )
+    final = np.asarray(run.final_10k)
+    print(
+        f"10k fixed starts: {final.mean():.2f} ± {final.std():.2f} (std), "
+        f"median {np.median(final):.2f}, worst {final.max():.1f}; "
         f"last 500-episode evaluation {np.mean(run.lengths[-1]):.2f}"
     )
 

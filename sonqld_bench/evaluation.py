@@ -1,13 +1,22 @@
-"""Greedy-policy evaluation on the mountain car, vectorised over episodes.
+"""Greedy-policy evaluation on the mountain car.
 
 The paper's figure of merit is the average episode length (steps to the goal, 200 when the
-goal is not reached) over random-start episodes of the greedy policy.
+goal is not reached) over random-start episodes of the greedy policy. `greedy_lengths` runs
+the episodes of many networks in a numba kernel (`_greedy_kernel`: no C compiler, the same
+code on x86-64 and aarch64); `greedy_lengths_torch` is the earlier numpy/torch loop, kept as
+its reference in the tests and for networks the kernel does not take.
+
+Two kinds of start sets: `fixed_starts(n)`, the same for every method (paired differences),
+and `fresh_starts(seed, n)`, drawn afresh per trial from the start distribution: only the
+latter gives an unbiased estimate of the expected episode length (docs/results.md).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
+import numba
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -46,7 +55,186 @@ def fixed_starts(n: int, seed: int = 2003) -> tuple[NDArray[np.float64], NDArray
     return mc.random_starts(np.random.default_rng(seed), n)
 
 
+def fresh_starts(
+    seed: tuple[int, ...] | int, n: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`n` starts drawn afresh from the start distribution with their own seed (one per trial)."""
+    return mc.random_starts(np.random.default_rng(seed), n)
+
+
 def greedy_lengths(
+    layers: Layers,
+    config: SONQLConfig,
+    position: NDArray[np.float64],
+    velocity: NDArray[np.float64],
+) -> NDArray[np.int64]:
+    """Episode lengths of each network's greedy policy: layers batched (T, ...), starts (T, E).
+
+    The numba kernel where it applies (tanh hidden layers of one width, one state of two
+    variables: the mountain car), else `greedy_lengths_torch`. Both act on float32 Q values of
+    the scaled state (float64 dynamics); they differ only where two actions' Q values tie
+    within float32 rounding (tanh: a rational approximation within 3e-7 here, 2σ(2h) − 1 in
+    torch).
+    """
+    widths = {w.shape[1] for w, _ in layers[:-1]}
+    if len(widths) != 1 or layers[0][0].shape[2] != 3 or len(config.state_low) != 2:
+        return greedy_lengths_torch(layers, config, position, velocity)
+    w1, b1 = layers[0]
+    hidden = layers[1:-1]
+    n_nets, width = w1.shape[0], w1.shape[1]
+    wh = np.zeros((n_nets, len(hidden), width, width), np.float32)
+    bh = np.zeros((n_nets, len(hidden), width), np.float32)
+    for i, (w, b) in enumerate(hidden):
+        wh[:, i], bh[:, i] = w, b
+    wo, bo = layers[-1]
+    actions = config.scale_action(config.actions()).astype(np.float32)
+    lengths = np.empty(position.shape, np.int64)
+    _greedy_kernel(
+        np.ascontiguousarray(w1, np.float32),
+        np.ascontiguousarray(b1, np.float32),
+        wh,
+        bh,
+        np.ascontiguousarray(wo[:, 0, :], np.float32),
+        np.ascontiguousarray(bo[:, 0], np.float32),
+        actions,
+        FORCES[: actions.size].astype(np.float64),
+        np.asarray(config.state_low, np.float64),
+        np.asarray(config.state_high, np.float64),
+        np.ascontiguousarray(position, np.float64),
+        np.ascontiguousarray(velocity, np.float64),
+        lengths,
+    )
+    return lengths
+
+
+LANES = 64
+"""Episodes the kernel advances side by side per network (its innermost loops run over them)."""
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tanh(x: Any) -> Any:  # float32 in, float32 out (numba types it)
+    """tanh as Eigen's rational minimax approximation (degree 13 over 6), within 3e-7 (float32);
+    the batch step's (`sonqld/core/batch_step.c`)."""
+    x = min(max(x, np.float32(-7.90531110763549805)), np.float32(7.90531110763549805))
+    x2 = x * x
+    p = x2 * np.float32(-2.76076847742355e-16) + np.float32(2.00018790482477e-13)
+    p = p * x2 + np.float32(-8.60467152213735e-11)
+    p = p * x2 + np.float32(5.12229709037114e-08)
+    p = p * x2 + np.float32(1.48572235717979e-05)
+    p = p * x2 + np.float32(6.37261928875436e-04)
+    p = p * x2 + np.float32(4.89352455891786e-03)
+    q = x2 * np.float32(1.19825839466702e-06) + np.float32(1.18534705686654e-04)
+    q = q * x2 + np.float32(2.26843463243900e-03)
+    q = q * x2 + np.float32(4.89352518554385e-03)
+    return x * p / q
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _greedy_kernel(
+    w1: NDArray[np.float32],
+    b1: NDArray[np.float32],
+    wh: NDArray[np.float32],
+    bh: NDArray[np.float32],
+    wo: NDArray[np.float32],
+    bo: NDArray[np.float32],
+    actions: NDArray[np.float32],
+    forces: NDArray[np.float64],
+    state_low: NDArray[np.float64],
+    state_high: NDArray[np.float64],
+    position: NDArray[np.float64],
+    velocity: NDArray[np.float64],
+    lengths: NDArray[np.int64],
+) -> None:
+    """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
+    takes the next start, so the lanes stay full until the starts run out. Plain IEEE
+    arithmetic (no fastmath), so the result does not depend on the CPU."""
+    n_nets, n_episodes = position.shape
+    n_hidden, width = wh.shape[1], w1.shape[1]
+    n_actions = actions.size
+    p = np.zeros(LANES)
+    v = np.zeros(LANES)
+    steps = np.zeros(LANES, np.int64)
+    episode = np.zeros(LANES, np.int64)
+    s0 = np.zeros(LANES, np.float32)
+    s1 = np.zeros(LANES, np.float32)
+    h = np.zeros((width, LANES), np.float32)
+    h_next = np.zeros((width, LANES), np.float32)
+    q = np.zeros(LANES, np.float32)
+    best_q = np.zeros(LANES, np.float32)
+    best = np.zeros(LANES, np.int64)
+    bias = np.zeros(width, np.float32)
+    span0, span1 = state_high[0] - state_low[0], state_high[1] - state_low[1]
+    for t in range(n_nets):
+        next_start = 0
+        for lane in range(LANES):
+            if next_start < n_episodes:
+                episode[lane] = next_start
+                p[lane] = position[t, next_start]
+                v[lane] = velocity[t, next_start]
+                next_start += 1
+            else:
+                episode[lane] = -1
+            steps[lane] = 0
+        running = min(LANES, n_episodes)
+        while running > 0:
+            for lane in range(LANES):
+                # SONQLConfig.scale_state, then float32
+                s0[lane] = np.float32(2.0 * (p[lane] - state_low[0]) / span0 - 1.0)
+                s1[lane] = np.float32(2.0 * (v[lane] - state_low[1]) / span1 - 1.0)
+            for a in range(n_actions):
+                for u in range(width):
+                    bias[u] = b1[t, u] + actions[a] * w1[t, u, 2]
+                for u in range(width):
+                    wa, wb, c = w1[t, u, 0], w1[t, u, 1], bias[u]
+                    for lane in range(LANES):
+                        h[u, lane] = _tanh(s0[lane] * wa + s1[lane] * wb + c)
+                for k in range(n_hidden):
+                    for o in range(width):
+                        c = bh[t, k, o]
+                        for lane in range(LANES):
+                            h_next[o, lane] = c
+                        for u in range(width):
+                            w = wh[t, k, o, u]
+                            for lane in range(LANES):
+                                h_next[o, lane] += w * h[u, lane]
+                        for lane in range(LANES):
+                            h_next[o, lane] = _tanh(h_next[o, lane])
+                    h, h_next = h_next, h
+                for lane in range(LANES):
+                    q[lane] = bo[t]
+                for u in range(width):
+                    w = wo[t, u]
+                    for lane in range(LANES):
+                        q[lane] += w * h[u, lane]
+                for lane in range(LANES):
+                    if a == 0 or q[lane] > best_q[lane]:
+                        best_q[lane] = q[lane]
+                        best[lane] = a
+            for lane in range(LANES):
+                if episode[lane] < 0:
+                    continue
+                # mountain_car.step_batch, one car
+                x = p[lane]
+                speed = v[lane] + forces[best[lane]] * mc.FORCE + np.cos(3.0 * x) * (-mc.GRAVITY)
+                speed = min(max(speed, -mc.MAX_SPEED), mc.MAX_SPEED)
+                x = min(max(x + speed, mc.MIN_POSITION), mc.MAX_POSITION)
+                if x == mc.MIN_POSITION and speed < 0.0:
+                    speed = 0.0
+                steps[lane] += 1
+                if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
+                    lengths[t, episode[lane]] = steps[lane]
+                    steps[lane] = 0
+                    if next_start < n_episodes:
+                        episode[lane] = next_start
+                        x, speed = position[t, next_start], velocity[t, next_start]
+                        next_start += 1
+                    else:
+                        episode[lane] = -1
+                        running -= 1
+                p[lane], v[lane] = x, speed
+
+
+def greedy_lengths_torch(
     layers: Layers,
     config: SONQLConfig,
     position: NDArray[np.float64],

@@ -2,8 +2,11 @@
 
 Learning phases alternate with evaluation phases: every `eval_every` SONQL iterations each
 trial's greedy policy runs 500 random-start episodes and the average episode length is
-recorded. After learning, each final policy is also evaluated on 10,000 fixed starts, since a
-500-episode average scatters by about ±1.2 on its own.
+recorded. After learning, each final policy is scored on 100,000 starts drawn afresh from the
+start distribution with the trial's own seed (`evaluation.fresh_starts`): the headline, an
+unbiased estimate of its expected episode length. It is also run on the 10,000 fixed starts
+every method shares (`evaluation.fixed_starts`), for paired differences only: that set is
+easier than the distribution (the optimum: 48.88 on it, 49.2 in expectation).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from dataclasses import dataclass, field
 from itertools import chain
 from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
@@ -28,7 +32,7 @@ from schemas import Weights, encode
 from sonqld.core import SONQLConfig, epsilon_greedy, q_values
 from sonqld.core.network import select
 from sonqld.core.sonql import SONQL
-from sonqld_bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
+from sonqld_bench.evaluation import episode_lengths, fixed_starts, fresh_starts, greedy_lengths
 
 Progress = Callable[[int], None]
 """Called with the number of SONQL iterations just completed (for a progress bar)."""
@@ -59,6 +63,11 @@ calibrated on 5 trials at each run's length (the database keeps growing slowly w
 iterations): 276, 149 and 81 samples at τ 0.0965, 0.1324, 0.1737, then scaled by size ∝ τ^−2.1."""
 
 
+FRESH_STREAM = 4
+"""The seed sequence's second word for the final scoring's fresh starts (learning uses 1, the
+forward and random policies 2)."""
+
+
 @dataclass
 class SonqlRun:
     """Everything one batch of SONQL trials produced."""
@@ -71,22 +80,45 @@ class SonqlRun:
     """Per evaluation, per trial: the 500-episode average length."""
     db_sizes: list[list[int]] = field(default_factory=list)
     final_10k: list[float] = field(default_factory=list)
+    """Per trial: the final policy's average on `evaluation.fixed_starts(10_000)`."""
+    final_fresh: list[float] = field(default_factory=list)
+    """Per trial: the final policy's average on its own fresh starts (the headline)."""
+    final_fresh_se: list[float] = field(default_factory=list)
+    """Per trial: the standard error of `final_fresh` (episode lengths' std / √n)."""
+    fresh_episodes: int = 0
     wall_s: float = 0.0
     layers: list[tuple[NDArray[np.float32], NDArray[np.float32]]] = field(default_factory=list)
 
-    def summary(self) -> dict[str, object]:
+    def summary(self) -> dict[str, Any]:
+        """The figures of results.json: `mean`, `std_error` (of the mean over trials), `std`
+        (over trials), `worst`, `trials_above_*` and `per_trial` all on the fresh starts;
+        `fixed_10k` for paired differences between methods."""
         final_500 = np.asarray(self.lengths[-1])
         final_10k = np.asarray(self.final_10k)
+        fresh = np.asarray(self.final_fresh)
         curve = np.asarray(self.lengths)
+        n = fresh.size
         return {
             "density": self.density,
-            "mean": float(final_10k.mean()),
-            "std": float(final_10k.std()),
-            "per_trial": final_10k.round(3).tolist(),
+            "mean": float(fresh.mean()),
+            "std_error": float(fresh.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+            "std": float(fresh.std()),
+            "median": float(np.median(fresh)),
+            "worst": float(fresh.max()),
+            "per_trial": fresh.round(3).tolist(),
+            "per_trial_std_error": np.asarray(self.final_fresh_se).round(4).tolist(),
+            "fresh_episodes": self.fresh_episodes,
+            "trials_above_55": int((fresh > 55).sum()),
+            "trials_above_60": int((fresh > 60).sum()),
+            "fixed_10k": {
+                "mean": float(final_10k.mean()),
+                "std": float(final_10k.std()),
+                "worst": float(final_10k.max()),
+                "per_trial": final_10k.round(3).tolist(),
+            },
             "mean_500": float(final_500.mean()),
             "std_500": float(final_500.std()),
             "per_trial_500": final_500.round(3).tolist(),
-            "trials_above_60": int((final_10k > 60).sum()),
             "curve": {
                 "iterations": self.iterations,
                 "updates": self.updates,
@@ -110,8 +142,13 @@ def train_sonql(
     eval_episodes: int = 500,
     final_episodes: int = 10_000,
     progress: Progress | None = None,
+    fresh_episodes: int = 100_000,
 ) -> SonqlRun:
-    """Run `n_trials` independent SONQL learners on the mountain car, side by side."""
+    """Run `n_trials` independent SONQL learners on the mountain car, side by side.
+
+    Trial i's final policy is scored on `fresh_episodes` starts of
+    `fresh_starts((seed, FRESH_STREAM, i))`: seeded, and apart from every stream learning draws.
+    """
     start = time.perf_counter()
     agent = SONQL(config, n_nets=n_trials, seed=seed)
     rng = np.random.default_rng([seed, 1])
@@ -152,6 +189,13 @@ def train_sonql(
         run.layers, config, np.tile(fp, (n_trials, 1)), np.tile(fv, (n_trials, 1))
     )
     run.final_10k = final.mean(axis=1).tolist()
+    run.fresh_episodes = fresh_episodes
+    for trial in range(n_trials):
+        sp, sv = fresh_starts((seed, FRESH_STREAM, trial), fresh_episodes)
+        one = [(w[trial : trial + 1], b[trial : trial + 1]) for w, b in run.layers]
+        lengths = greedy_lengths(one, config, sp[None], sv[None])
+        run.final_fresh.append(float(lengths.mean()))
+        run.final_fresh_se.append(float(lengths.std(ddof=1) / np.sqrt(fresh_episodes)))
     run.wall_s = time.perf_counter() - start
     return run
 
@@ -227,6 +271,9 @@ def train_sonql_parallel(
     merged.lengths = [list(chain.from_iterable(r.lengths[k] for r in runs)) for k in evaluations]
     merged.db_sizes = [list(chain.from_iterable(r.db_sizes[k] for r in runs)) for k in evaluations]
     merged.final_10k = list(chain.from_iterable(r.final_10k for r in runs))
+    merged.final_fresh = list(chain.from_iterable(r.final_fresh for r in runs))
+    merged.final_fresh_se = list(chain.from_iterable(r.final_fresh_se for r in runs))
+    merged.fresh_episodes = runs[0].fresh_episodes
     merged.layers = [
         (
             np.concatenate([r.layers[i][0] for r in runs]),
@@ -243,14 +290,18 @@ def fixed_policy_lengths(
     n_trials: int,
     seed: int,
     episodes: int = 10_000,
+    fresh: bool = False,
 ) -> list[float]:
-    """Per trial, the average length of a policy that ignores the state (forward, random)."""
+    """Per trial, the average length of a policy that ignores the state (forward, random):
+    on `fixed_starts(episodes)`, or with `fresh` on each trial's own fresh starts."""
     rng = np.random.default_rng([seed, 2])
-    p, v = fixed_starts(episodes)
-    return [
-        float(episode_lengths(lambda pp, _vv: policy(rng, pp.size), p, v).mean())
-        for _ in range(n_trials)
-    ]
+    lengths = []
+    for trial in range(n_trials):
+        p, v = (
+            fresh_starts((seed, FRESH_STREAM, trial), episodes) if fresh else fixed_starts(episodes)
+        )
+        lengths.append(float(episode_lengths(lambda pp, _vv: policy(rng, pp.size), p, v).mean()))
+    return lengths
 
 
 def save_weights(run: SonqlRun, directory: Path, name: str) -> list[str]:

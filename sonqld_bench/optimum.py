@@ -52,6 +52,10 @@ _CAP = mc.MAX_STEPS
 """Lower bounds saturate here: an episode never counts more than 200 steps."""
 
 
+FRESH_SEED = (2003, 4)
+"""Seed of the optimum's fresh starts (`fixed_starts(100_000)` would begin with the 10k set)."""
+
+
 @dataclass
 class OptimumResult:
     """The optimum's figures: achieved (upper bound) and proven (lower bound) averages."""
@@ -59,7 +63,8 @@ class OptimumResult:
     mean_length_10k: float
     """The lookahead policy's average on `evaluation.fixed_starts(10_000)` (achieved)."""
     mean_length_100k: float | None
-    """The same on `evaluation.fixed_starts(100_000)` (`large_starts` of them; None for 0)."""
+    """The same on `evaluation.fresh_starts(FRESH_SEED, 100_000)` (`large_starts` of them; None
+    for 0): starts drawn apart from the 10k fixed set, an unbiased estimate of the expectation."""
     std_error: float | None
     """Sampling standard error of the 100k average as an estimate of the start distribution's."""
     std_error_10k: float
@@ -466,7 +471,7 @@ def compute_optimum(
     lb10 = _lower_bounds(lb_table, p10, v10)
     mean_100k = std_error = lb_100k = None
     if large_starts > 0:
-        p100, v100 = evaluation.fixed_starts(large_starts)
+        p100, v100 = evaluation.fresh_starts(FRESH_SEED, large_starts)
         lengths_100k = evaluation.episode_lengths(optimum_policy(values, lookahead), p100, v100)
         mean_100k = float(lengths_100k.mean())
         std_error = float(lengths_100k.std(ddof=1) / np.sqrt(lengths_100k.size))
@@ -550,7 +555,7 @@ def main() -> None:
     print(
         f"optimum (achieved by the {r.grid[0]}² policy): 10k fixed starts "
         f"{r.mean_length_10k:.3f} ± {r.std_error_10k:.3f}, 100k starts "
-        f"{r.mean_length_100k:.3f} ± {r.std_error:.3f} (± = sampling standard error)"
+        f"{r.mean_length_100k:.3f} ± {r.std_error:.3f} fresh (± = sampling standard error)"
     )
     print(
         f"rigorous lower bound ({r.lb_cells}² cells): 10k {r.lower_bound_10k:.3f}, "

@@ -48,6 +48,9 @@ class QLearningResult:
     """The last evaluation of the curve (the paper's own kind of figure)."""
     final_length_10k: float
     """The final table's greedy policy on `evaluation.fixed_starts(10_000)`."""
+    final_length_fresh: float
+    """The same on `fresh_episodes` starts of `evaluation.fresh_starts((seed, 4))` (unbiased)."""
+    final_std_error_fresh: float
     learn_s: float
     """Seconds in the numba learning loop alone (excludes compilation and evaluations)."""
     learn_cpu_s: float
@@ -156,6 +159,7 @@ def run_qlearning(
     iterations: int = 10_000_000,
     eval_every: int = 100_000,
     eval_episodes: int = 500,
+    fresh_episodes: int = 100_000,
 ) -> QLearningResult:
     """One seeded, deterministic trial of the paper's tabular Q-learning baseline."""
     start = time.perf_counter()
@@ -180,12 +184,17 @@ def run_qlearning(
         curve_iterations.append(done)
         curve_lengths.append(float(lengths.mean()))
     fixed = evaluation.episode_lengths(greedy_table_policy(table), *evaluation.fixed_starts(10_000))
+    fresh = evaluation.episode_lengths(
+        greedy_table_policy(table), *evaluation.fresh_starts((seed, 4), fresh_episodes)
+    )
     return QLearningResult(
         seed=seed,
         curve_iterations=curve_iterations,
         curve_lengths=curve_lengths,
         final_length_500=curve_lengths[-1],
         final_length_10k=float(fixed.mean()),
+        final_length_fresh=float(fresh.mean()),
+        final_std_error_fresh=float(fresh.std(ddof=1) / np.sqrt(fresh.size)),
         learn_s=learn_s,
         learn_cpu_s=learn_cpu_s,
         wall_s=time.perf_counter() - start,
@@ -200,7 +209,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=10_000_000)
     parser.add_argument("--eval-every", type=int, default=100_000)
     args = parser.parse_args()
-    run_qlearning(0, iterations=1000, eval_every=1000)  # compile (or load the cache) first
+    run_qlearning(
+        0, iterations=1000, eval_every=1000, fresh_episodes=10
+    )  # compile (or load the cache) first
     results = [
         run_qlearning(s, iterations=args.iterations, eval_every=args.eval_every)
         for s in range(args.seeds)
@@ -209,6 +220,7 @@ def main() -> None:
         print(
             f"seed {r.seed}: last 500-episode eval {r.final_length_500:6.2f}, "
             f"10k fixed starts {r.final_length_10k:6.2f}, "
+            f"100k fresh starts {r.final_length_fresh:6.2f} ± {r.final_std_error_fresh:.2f}, "
             f"learning {r.learn_s:.2f} s ({r.learn_cpu_s:.2f} s CPU), wall {r.wall_s:.2f} s"
         )
     f10k = np.array([r.final_length_10k for r in results])

@@ -100,10 +100,19 @@ def run_mountain_car(
         q_runs = [f.result() for f in q_futures]
         optimum = optimum_future.result()
     q_10k = np.array([r.final_length_10k for r in q_runs])
+    q_fresh = np.array([r.final_length_fresh for r in q_runs])
     methods["qlearning"] = {
-        "mean": float(q_10k.mean()),
-        "std": float(q_10k.std()),
-        "per_trial": q_10k.round(3).tolist(),
+        "mean": float(q_fresh.mean()),
+        "std_error": _std_error(q_fresh),
+        "std": float(q_fresh.std()),
+        "worst": float(q_fresh.max()),
+        "per_trial": q_fresh.round(3).tolist(),
+        "per_trial_std_error": [round(r.final_std_error_fresh, 4) for r in q_runs],
+        "fixed_10k": {
+            "mean": float(q_10k.mean()),
+            "std": float(q_10k.std()),
+            "per_trial": q_10k.round(3).tolist(),
+        },
         "per_trial_500": [round(r.final_length_500, 3) for r in q_runs],
         "iterations": q_runs[0].curve_iterations[-1],
         "curve": {
@@ -121,14 +130,23 @@ def run_mountain_car(
         return rng.integers(0, 3, n)
 
     for name, policy in (("forward", forward), ("random", uniform)):
-        lengths = np.array(bench.fixed_policy_lengths(policy, min(trials, 10), seed))
+        n = min(trials, 10)
+        lengths = np.array(bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES, fresh=True))
+        fixed = np.array(bench.fixed_policy_lengths(policy, n, seed))
         methods[name] = {
             "mean": float(lengths.mean()),
+            "std_error": _std_error(lengths),
             "std": float(lengths.std()),
             "per_trial": lengths.round(3).tolist(),
+            "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
         }
+    fresh_optimum = optimum.mean_length_100k is not None
     methods["optimum"] = {
-        "mean": optimum.mean_length_10k,
+        # the fresh 100k figure where computed (the full run), else the fixed set's (--quick)
+        "mean": optimum.mean_length_100k if fresh_optimum else optimum.mean_length_10k,
+        "std_error": optimum.std_error if fresh_optimum else optimum.std_error_10k,
+        "measure": "fresh_100k" if fresh_optimum else "fixed_10k",
+        "fixed_10k": {"mean": optimum.mean_length_10k},
         "mean_100k": optimum.mean_length_100k,
         "std_error_100k": optimum.std_error,
         "lower_bound": optimum.lower_bound_10k,
@@ -141,6 +159,15 @@ def run_mountain_car(
     results["figures"] = [str(p) for p in plot_learning_curves(results, out)]
     bench.write_results(out, results)
     return results
+
+
+FRESH_EPISODES = 100_000
+"""Fresh starts per trial for the headline scores (`mountain_car.train_sonql`'s default)."""
+
+
+def _std_error(values: NDArray[np.float64]) -> float:
+    """The standard error of the mean over trials (NaN for one trial)."""
+    return float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
 
 
 def table(results: dict[str, Any]) -> str:
@@ -156,11 +183,22 @@ def table(results: dict[str, Any]) -> str:
         "sonql_d1": "no convergence",
         "optimum": "-",
     }
-    lines = [f"{'method':<12} {'paper':>16} {'ours (10k starts)':>20} {'ours (last 500)':>17}"]
+    lines = [
+        "ours: mean ± standard error over trials, each trial's final policy on its own fresh "
+        "starts (100k; the optimum under --quick: the 10k fixed set); std over trials; "
+        "fixed: the 10k fixed starts (for paired differences only)",
+        f"{'method':<12} {'paper':>16} {'ours (fresh)':>16} {'std':>6} {'worst':>6} "
+        f"{'fixed 10k':>9} {'last 500':>15}",
+    ]
     for name, m in results["methods"].items():
-        ours = f"{m['mean']:.2f} ± {m.get('std', 0.0):.2f}"
+        ours = f"{m['mean']:.2f} ± {m.get('std_error') or 0.0:.2f}"
+        std = f"{m['std']:.2f}" if "std" in m else ""
+        worst = f"{m['worst']:.1f}" if "worst" in m else ""
+        fixed = f"{m['fixed_10k']['mean']:.2f}" if "fixed_10k" in m else ""
         last = f"{m['mean_500']:.2f} ± {m['std_500']:.2f}" if "mean_500" in m else ""
-        worst = f"  worst trial {max(m['per_trial']):.1f}" if name.startswith("sonql") else ""
-        lines.append(f"{name:<12} {paper.get(name, '-'):>16} {ours:>20} {last:>17}{worst}")
+        lines.append(
+            f"{name:<12} {paper.get(name, '-'):>16} {ours:>16} {std:>6} {worst:>6} "
+            f"{fixed:>9} {last:>15}"
+        )
     lines.append(f"wall time {results['wall_s']:.0f} s")
     return "\n".join(lines)

@@ -12,7 +12,13 @@ from plant_sim import mountain_car as mc
 from sonqld.core import q_values
 from sonqld.core.network import init_layers, select
 from sonqld_bench import mountain_car as bench
-from sonqld_bench.evaluation import episode_lengths, fixed_starts, greedy_lengths
+from sonqld_bench.evaluation import (
+    episode_lengths,
+    fixed_starts,
+    fresh_starts,
+    greedy_lengths,
+    greedy_lengths_torch,
+)
 
 
 def test_dynamics_match_gymnasium_step_for_step() -> None:
@@ -68,6 +74,30 @@ def test_batched_greedy_evaluation_matches_the_single_network_one() -> None:
         np.testing.assert_array_equal(batched[t], single)
 
 
+def test_greedy_kernel_matches_the_torch_evaluation() -> None:
+    """The numba kernel against the numpy/torch loop it replaced, on random networks (long
+    episodes, many cut at 200) and on networks of 1 and 2 hidden layers; starts fewer than its
+    lanes and many more, so that lanes refill and run dry."""
+    for hidden, seed in (((15, 15), 0), ((8,), 1), ((15, 15, 15), 2)):
+        cfg = bench.MOUNTAIN_CAR.model_copy(update={"hidden": hidden})
+        layers = init_layers(cfg.layer_sizes, np.random.default_rng(seed), n_nets=3)
+        for n in (5, 700):
+            p, v = fresh_starts((seed, n), 3 * n)
+            p, v = p.reshape(3, n), v.reshape(3, n)
+            kernel = greedy_lengths(layers, cfg, p, v)
+            reference = greedy_lengths_torch(layers, cfg, p, v)
+            # they may part only where two actions' Q tie within float32 rounding
+            assert (kernel != reference).mean() < 0.002
+            assert abs(kernel.mean() - reference.mean()) < 0.2
+
+
+def test_fresh_starts_are_seeded_and_differ_from_the_fixed_set() -> None:
+    a, b = fresh_starts((0, 4, 1), 1000), fresh_starts((0, 4, 1), 1000)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert not np.array_equal(fresh_starts((0, 4, 2), 1000)[0], a[0])
+    assert not np.array_equal(fixed_starts(1000)[0], a[0])
+
+
 def test_short_sonql_run_beats_the_random_and_forward_policies() -> None:
     run = bench.train_sonql(
         bench.MOUNTAIN_CAR,
@@ -77,6 +107,7 @@ def test_short_sonql_run_beats_the_random_and_forward_policies() -> None:
         eval_every=1000,
         eval_episodes=100,
         final_episodes=1000,
+        fresh_episodes=2000,
     )
     random_policy = np.mean(
         bench.fixed_policy_lengths(lambda rng, n: rng.integers(0, 3, n), 1, 0, episodes=1000)
@@ -88,6 +119,13 @@ def test_short_sonql_run_beats_the_random_and_forward_policies() -> None:
     # average, better than random in every trial. (At 3,000 iterations the benchmark's
     # config, its TD errors clipped, has not got there yet: 86.5, 93.4, 83.3.)
     assert np.mean(run.final_10k) < 80 and max(run.final_10k) < 150
+    # the headline: each trial on its own 2,000 fresh starts, its standard error beside it
+    assert np.mean(run.final_fresh) < 80 and max(run.final_fresh) < 150
+    assert all(0.0 < se < 2.0 for se in run.final_fresh_se)
+    summary = run.summary()
+    assert summary["mean"] == pytest.approx(np.mean(run.final_fresh))
+    assert summary["fixed_10k"]["mean"] == pytest.approx(np.mean(run.final_10k))
+    assert summary["fresh_episodes"] == 2000
     assert run.iterations == [1000, 2000, 3000, 4000]
     assert 100 < np.mean(run.db_sizes[-1]) < 470
 
@@ -95,8 +133,14 @@ def test_short_sonql_run_beats_the_random_and_forward_policies() -> None:
 def test_training_is_reproducible_under_a_seed() -> None:
     def final(seed: int) -> list[float]:
         return bench.train_sonql(
-            bench.MOUNTAIN_CAR, 2, iterations=300, seed=seed, eval_every=300, final_episodes=200
-        ).final_10k
+            bench.MOUNTAIN_CAR,
+            2,
+            iterations=300,
+            seed=seed,
+            eval_every=300,
+            final_episodes=200,
+            fresh_episodes=500,
+        ).final_fresh
 
     assert final(1) == final(1)
     assert final(1) != final(2)
