@@ -110,7 +110,7 @@ def main() -> None:
             h.wait()
     spent = [b - a for a, b in zip(before, cpu_times(), strict=False)]
     summary = json.loads((args.out / "summary.json").read_text())
-    rt = summary["realtime"]
+    (rt,) = summary["run"]["realtime"].values()
     metrics = json.loads((args.out / "metrics.json").read_text())
     wakes = json.loads(probe_file.read_text())
     result = {
@@ -119,8 +119,10 @@ def main() -> None:
         "period_ms": period_ms,
         "hogs": args.hogs,
         "realtime": rt,
-        "learner_sweeps_per_s": {d: s["sweeps_per_s"] for d, s in summary["learner"].items()},
-        "wall_seconds": summary["wall_seconds"],
+        "learner_sweeps_per_s": {
+            k: s["sweeps_per_s"] for k, s in summary["run"]["learner"].items()
+        },
+        "wall_seconds": summary["run"]["wall_seconds"],
         "wake_probe": percentiles([late for _, late in wakes]),
         "late_ticks": [late_ticks(metrics, wakes, over) for over in (1e-3, period_ms / 2e3)],
         "steal_percent": 100.0 * spent[7] / sum(spent) if len(spent) > 7 else None,

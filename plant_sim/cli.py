@@ -21,7 +21,13 @@ def _uris_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "uris/ROBOT/cmd/velocity, hold the token sonql/ROBOT/alive/plant. Default network: a "
         "Zenoh peer on loopback, multicast scouting off, listening on tcp/127.0.0.1:7447.",
     )
-    p.add_argument("--robot", required=True, help="robot name, one key chunk of [a-z0-9_-]")
+    p.add_argument(
+        "--robot",
+        required=True,
+        action="append",
+        help="robot name, one key chunk of [a-z0-9_-]; repeat it for a fleet in one process "
+        "(each robot in its own tank, robot i seeded SEED + 10000 i)",
+    )
     p.add_argument("--config", help="UrisConfig as .json or .toml (default: built-in values)")
     _network_and_clock(p)
     _realtime(p)
@@ -51,6 +57,8 @@ def _run_uris(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         cfg = UrisConfig.from_file(args.config) if args.config else UrisConfig()
     except (ValidationError, OSError, ValueError) as exc:
         parser.error(str(exc))
+    if len(set(args.robot)) != len(args.robot):
+        parser.error(f"--robot names repeat: {args.robot}")
     return _serve(args, parser, lambda conf, clock: serve(args.robot, cfg, conf, **clock))
 
 
@@ -102,7 +110,8 @@ def _serve(
     from sonqld.bus import zenoh_config
 
     try:
-        validate_name(args.robot, "robot")
+        for robot in args.robot if isinstance(args.robot, list) else [args.robot]:
+            validate_name(robot, "robot")
         if hasattr(args, "behavior"):  # the mountain car's: it runs the external behaviour
             validate_name(args.behavior, "behavior")
     except InvalidKeyError as exc:

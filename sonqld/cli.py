@@ -91,7 +91,18 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
         type=Path,
         help="AppConfig (default deploy/config/uris-DOF.toml or mountain-car.toml)",
     )
+    p.add_argument(
+        "--robots", type=positive_int, default=1, help="URIS: a fleet of N robots (default 1)"
+    )
+    p.add_argument(
+        "--shared",
+        action="store_true",
+        help="the robots pool their experience: one database and network per DOF",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="do not record the dashboard")
+    p.add_argument(
+        "--dashboard-robot", metavar="NAME", help="the robot the dashboard records (the first)"
+    )
     p.add_argument("--out", type=Path, required=True, help="directory for summary.json and logs")
 
 

@@ -288,7 +288,8 @@ def test_the_mountain_car_over_zenoh_in_lock_step_is_the_in_process_run_bit_for_
 ) -> None:
     out = tmp_path / "demo"
     summary = mountain_car_demo(out, "--lock-step", "1", "--seed", "3")
-    curve = summary["reward_curve"]["force"]
+    (car,) = summary["robots"].values()
+    curve = car["reward_curve"]["force"]
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
     plant = MountainCarPlant()
     reference = episode.learn(cfg, plant, seed=3, ticks=len(curve["avg20"]) + 1, sweeps=1)
@@ -296,7 +297,7 @@ def test_the_mountain_car_over_zenoh_in_lock_step_is_the_in_process_run_bit_for_
     assert curve["avg20"] == reference.avg20["force"][: len(curve["avg20"])]
     executed = [a.actions["force"] for a in _actions(cfg, 3, len(curve["executed"]))]
     assert curve["executed"] == executed
-    assert summary["evaluation"]["force"]["episodes"] == 10_000
+    assert car["evaluation"]["force"]["episodes"] == 10_000
 
 
 def _actions(cfg: AppConfig, seed: int, ticks: int) -> list[Action]:
@@ -376,7 +377,9 @@ def test_stale_readings_give_each_dofs_safe_action() -> None:
 
 def test_the_mountain_car_over_zenoh_in_scaled_time_keeps_its_ticks(tmp_path: Path) -> None:
     summary = mountain_car_demo(tmp_path / "demo", "--time-scale", "20", "--seed", "0")
-    assert summary["clock"] == "time scale 20" and summary["ticks"] >= 400
-    assert summary["realtime"]["reading_to_command"]["n"] >= 390
-    assert summary["weights_version"]["force"] >= 300  # the learner kept up (1 sweep a sample)
-    assert summary["realtime"]["stale_ticks"] <= 5
+    assert summary["clock"] == "time scale 20" and summary["ticks"] == 400
+    (rt,) = summary["run"]["realtime"].values()
+    (car,) = summary["robots"].values()
+    assert rt["reading_to_command"]["n"] >= 390
+    assert car["weights_version"]["force"] >= 300  # the learner kept up (1 sweep a sample)
+    assert rt["stale_ticks"] <= 5

@@ -89,19 +89,21 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     done = run_demo(argv, timeout=180)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    curve = summary["reward_curve"]["yaw"]["avg20"]
+    robot = summary["robots"]["uris1"]
+    curve = robot["reward_curve"]["yaw"]["avg20"]
     assert len(curve) >= 99
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
     reference = episode.learn(cfg, UrisPlant(UrisConfig()), seed=0, ticks=len(curve) + 1, sweeps=5)
     assert curve == reference.avg20[Dof.YAW][: len(curve)]  # bit for bit, over the bus
-    greedy = summary["evaluation"]["yaw"]["greedy"]
+    greedy = robot["evaluation"]["yaw"]["greedy"]
     assert greedy > evaluate(UrisConfig(), 0, 400, hold_still)[Dof.YAW] + 0.3
-    rt = summary["realtime"]
+    rt = summary["run"]["realtime"]["uris1"]
     # Every tick is timed; every learnt sample's weights are timed into use (the config does
     # not learn the transitions with the target unseen, so there are fewer of them).
-    learnt = summary["weights_version"]["yaw"]
+    learnt = robot["weights_version"]["yaw"]  # trained on the run's last sample
     assert rt["tick_lateness"]["n"] >= 99 and learnt >= 50
-    assert learnt - 1 <= rt["weights_publish_to_use"]["n"] <= learnt
+    # The daemon runs on a few ticks past the run's end before it is stopped.
+    assert learnt - 1 <= rt["weights_publish_to_use"]["n"] <= learnt + 10
     metrics = json.loads((out / "metrics.json").read_text())  # bench/realtime.py reads these
     starts = metrics["tick_start"]
     assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
@@ -123,11 +125,12 @@ def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Pat
     done = run_demo(argv, timeout=180)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    versions = summary["weights_version"]  # lock-step: one version per sample learnt
+    robot = summary["robots"]["uris1"]
+    versions = robot["weights_version"]  # lock-step: one version per sample learnt
     assert 0 < versions["x"] < versions["yaw"] - 20  # seed 0 loses the target ≈ 50 ticks
-    assert summary["wall_seconds"] < 60  # ≈ 4 s; 20 waits for x would take 100 s
+    assert summary["run"]["wall_seconds"] < 60  # ≈ 4 s; 20 waits for x would take 100 s
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
-    curves = {d: summary["reward_curve"][d.value]["avg20"] for d in Dof}
+    curves = {d: robot["reward_curve"][d.value]["avg20"] for d in Dof}
     ticks = len(curves[Dof.X]) + 1
     reference = episode.learn(cfg, UrisPlant(UrisConfig()), seed=0, ticks=ticks, sweeps=3)
     for d, curve in curves.items():

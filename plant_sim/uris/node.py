@@ -3,7 +3,8 @@ lock-step time.
 
 Keys (schemas.keys): publishes `uris/{robot}/sensors` (SensorReading) and `uris/{robot}/truth`
 (GroundTruth) once per sample, subscribes `uris/{robot}/cmd/velocity` (VelocityCommand) and
-holds the liveliness token `sonql/{robot}/alive/plant`.
+holds the liveliness token `sonql/{robot}/alive/plant`. One node may run a fleet: several
+robots, each in its own tank with its own seed, on one session and one clock.
 
 Clocks (`PlantRunner`, transport-free so tests can drive it directly):
 - scaled time, `time_scale` K (1 = real time): simulated time runs K times the wall clock.
@@ -215,53 +216,56 @@ class PlantRunner:
         return woke
 
 
-async def serve(
-    robot: str,
-    cfg: UrisConfig,
-    conf: zenoh.Config,
-    *,
-    time_scale: float | None = 1.0,
-    seed: int | None = None,
-    realtime_priority: int | None = None,
-    spin: float = 0.0,
-) -> Counter[str]:
-    """Run the plant node until SIGTERM/SIGINT; returns the rejected commands by reason."""
-    validate_name(robot, "robot")
-    sim = UrisSim(cfg)
-    sim.reset(seed)
-    rejected: Counter[str] = Counter()  # touched on Zenoh's thread and the loop's: see reject
-    rejections = Rejections(log)  # per "key:reason", rate-limited log; `rejected` per reason
-    count = threading.Lock()
-    cmd_key = plant_key(robot, PlantTopic.VELOCITY_COMMAND)
+ROBOT_SEED_STRIDE = 10_000
+"""Robot i of a fleet node is seeded `seed + i * ROBOT_SEED_STRIDE`: robot 0 is the single
+robot's run, and fleets of neighbouring seeds share no robot."""
 
-    def reject(reason: str, detail: str = "") -> None:
-        with count:
-            rejected[reason] += 1
-        rejections.add(f"{cmd_key}:{reason}", detail)
 
-    loop = asyncio.get_running_loop()
-    run_at_fifo(realtime_priority, log)
-    session = zenoh.open(conf)
-    try:
+def robot_seed(seed: int | None, index: int) -> int | None:
+    """The plant seed of robot `index` of a node started with `seed`."""
+    return None if seed is None else seed + index * ROBOT_SEED_STRIDE
+
+
+class _RobotNode:
+    """One robot's plant on a shared session: its simulator, keys, commander and token."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: str,
+        cfg: UrisConfig,
+        seed: int | None,
+        rejected: Counter[str],
+        count: threading.Lock,
+        ping: Callable[[str], None],
+        time_scale: float | None,
+        spin: float,
+    ) -> None:
+        self.robot = robot
+        self.sim = UrisSim(cfg)
+        self.sim.reset(seed)
+        rejections = Rejections(log)  # per "key:reason", rate-limited log; `rejected` per reason
+        cmd_key = plant_key(robot, PlantTopic.VELOCITY_COMMAND)
+
+        def reject(reason: str, detail: str = "") -> None:
+            with count:
+                rejected[reason] += 1
+            rejections.add(f"{cmd_key}:{reason}", detail)
+
         sensors = detected_publisher(session, plant_key(robot, PlantTopic.SENSORS))
         truth = session.declare_publisher(plant_key(robot, PlantTopic.GROUND_TRUTH))
 
-        ping_every = watchdog_interval()  # under systemd: WatchdogSec / 2
-        last_ping = time.monotonic()
-
         def publish(obs: Observation) -> None:
-            nonlocal last_ping
             sensors.put(encode(sensor_reading(obs)))
             truth.put(encode(ground_truth(obs, cfg)))
-            # Fed from the sample loop itself, so a stalled simulation gets restarted.
-            if ping_every is not None and time.monotonic() - last_ping >= ping_every:
-                last_ping = time.monotonic()
-                notify(watchdog=True, status=f"rejected: {rejections.summary(200) or 'none'}")
+            ping(rejections.summary(200))  # fed from the sample loop: a stall gets restarted
 
-        runner = PlantRunner(sim, publish, time_scale=time_scale, reject=reject, spin=spin)
-
+        self.runner = PlantRunner(
+            self.sim, publish, time_scale=time_scale, reject=reject, spin=spin
+        )
         commander = Follower(need_token=False, silence=COMMAND_SILENCE_S)
-        watcher = watch(session, cmd_key, feed(commander))
+        self._watcher = watch(session, cmd_key, feed(commander))
+        loop = asyncio.get_running_loop()
 
         def on_sample(sample: zenoh.Sample) -> None:
             """Zenoh's thread: only the followed daemon's valid commands reach the loop, so a
@@ -275,30 +279,76 @@ async def serve(
                 reject(exc.reason, exc.detail)
                 return
             with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
-                loop.call_soon_threadsafe(runner.submit, cmd)
+                loop.call_soon_threadsafe(self.runner.submit, cmd)
 
-        subscriber = session.declare_subscriber(cmd_key, on_sample)
-        token = session.liveliness().declare_token(alive_key(robot, "plant"))
+        self._subscriber = session.declare_subscriber(cmd_key, on_sample)
+        self._token = session.liveliness().declare_token(alive_key(robot, "plant"))
+        log.info("plant %s up, commands on %s", robot, cmd_key)
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._subscriber.undeclare()
+        self._watcher.undeclare()
+        log.info("plant %s down at t=%.1f s", self.robot, self.sim.time)
+
+
+async def serve(
+    robots: str | list[str],
+    cfg: UrisConfig,
+    conf: zenoh.Config,
+    *,
+    time_scale: float | None = 1.0,
+    seed: int | None = None,
+    realtime_priority: int | None = None,
+    spin: float = 0.0,
+) -> Counter[str]:
+    """Run the plant of one robot, or of several (a fleet: each in its own tank, robot i
+    seeded `robot_seed(seed, i)`, one session and one clock), until SIGTERM/SIGINT; returns
+    the rejected commands by reason."""
+    names = [robots] if isinstance(robots, str) else list(robots)
+    for name in names:
+        validate_name(name, "robot")
+    if len(set(names)) != len(names):
+        raise ValueError(f"robot names repeat: {names}")
+    rejected: Counter[str] = Counter()  # touched on Zenoh's thread and the loop's: see reject
+    count = threading.Lock()
+    ping_every = watchdog_interval()  # under systemd: WatchdogSec / 2
+    last_ping = time.monotonic()
+
+    def ping(summary: str) -> None:
+        nonlocal last_ping
+        if ping_every is not None and time.monotonic() - last_ping >= ping_every:
+            last_ping = time.monotonic()
+            notify(watchdog=True, status=f"rejected: {summary or 'none'}")
+
+    loop = asyncio.get_running_loop()
+    run_at_fifo(realtime_priority, log)
+    session = zenoh.open(conf)
+    nodes: list[_RobotNode] = []
+    try:
+        for i, name in enumerate(names):
+            seed_i = robot_seed(seed, i)
+            nodes.append(
+                _RobotNode(session, name, cfg, seed_i, rejected, count, ping, time_scale, spin)
+            )
+
+        def stop() -> None:
+            for n in nodes:
+                n.runner.stop()
+
         for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, runner.stop)
+            loop.add_signal_handler(sig, stop)
         mode = "lock-step" if time_scale is None else f"time scale {time_scale:g}"
-        log.info("plant %s up (%s), commands on %s", robot, mode, cmd_key)
-        notify(ready=True, status=f"plant {robot} up ({mode})")
+        notify(ready=True, status=f"plant {', '.join(names)} up ({mode})")
         try:
-            await runner.run()
+            await asyncio.gather(*(n.runner.run() for n in nodes))
         finally:
             notify(stopping=True)
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
-            token.undeclare()
-            subscriber.undeclare()
-            watcher.undeclare()
-        log.info(
-            "plant %s down at t=%.1f s, rejected: %s",
-            robot,
-            sim.time,
-            dict(rejected) or "none",
-        )
+        log.info("plant down, rejected: %s", dict(rejected) or "none")
     finally:
+        for n in nodes:
+            n.close()
         session.close()
     return rejected
