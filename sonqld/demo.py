@@ -37,7 +37,7 @@ import numpy as np
 import zenoh
 
 from plant_sim.uris.config import UrisConfig
-from plant_sim.uris.node import UrisPlant, robot_seed
+from plant_sim.uris.node import UrisPlant
 from plant_sim.uris.pd import evaluate as evaluate_pd
 from schemas import (
     DecodeError,
@@ -54,6 +54,7 @@ from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, ConfigError, ZenohConfig, load
 from sonqld.control import check_weights
 from sonqld.core import Layers, SONQLConfig
+from sonqld.fleet import learner_config, robot_config, robot_names, robot_seed
 
 EVAL_SAMPLES = 400
 EVAL_EPISODES = 10_000
@@ -183,14 +184,6 @@ class Progress:
             return " | ".join(parts)
 
 
-def fleet(base: str, n: int) -> list[str]:
-    """The robots' names: `base` alone, or its stem numbered 1..n (uris1 → uris1..urisN)."""
-    if n == 1:
-        return [base]
-    stem = base.rstrip("0123456789") or base
-    return [f"{stem}{i + 1}" for i in range(n)]
-
-
 def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     """The config every process of the demo runs: the file's, with the demo's clock and seed.
 
@@ -222,23 +215,6 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     return cfg.model_copy(
         update={"learner": cfg.learner.model_copy(update={"publish_period": period})}
     )
-
-
-def robot_config(cfg: AppConfig, robot: str, index: int) -> AppConfig:
-    """Robot `index`'s daemon config: its name, and its own seed (the plant's for it)."""
-    seed = robot_seed(cfg.daemon.seed, index)
-    return cfg.model_copy(
-        update={"robot": robot, "daemon": cfg.daemon.model_copy(update={"seed": seed})}
-    )
-
-
-def learner_config(cfg: AppConfig, robots: list[str]) -> AppConfig:
-    """The fleet's one learner: every robot's streams of the behaviour."""
-    if len(robots) == 1:
-        return cfg
-    streams = stream_pattern(StreamTopic.SAMPLES, behavior=cfg.behavior)
-    learner = cfg.learner.model_copy(update={"streams": streams})
-    return cfg.model_copy(update={"robot": robots[0], "learner": learner})
 
 
 def _spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -285,7 +261,7 @@ def run_demo(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"sonqld demo: invalid config: {exc}", file=sys.stderr)
         return 2
-    robots = fleet(cfg.robot, args.robots)
+    robots = robot_names(cfg.robot, args.robots)
     configs = {r: robot_config(cfg, r, i) for i, r in enumerate(robots)}
     files = {r: _named(out, "config", r, robots, ".json") for r in robots}
     for r, c in configs.items():
@@ -411,7 +387,6 @@ def summarise(
     per_robot: dict[str, object] = {}
     for i, robot in enumerate(robots):
         seed = robot_seed(args.seed, i)
-        assert seed is not None
         final = {dof: w for dof in learnt if (w := progress.final(robot, dof)) is not None}
         layers = {dof: check_weights(w, cfg.sonql(behaviour, dof)) for dof, w in final.items()}
         evaluation: dict[str, dict[str, float]] = {}

@@ -10,6 +10,7 @@ score the learnt policy greedily. Any behaviour, any `Plant`: URIS's is
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -20,7 +21,7 @@ from sonqld.appconfig import AppConfig
 from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, check_weights
 from sonqld.core import Layers, SONQLConfig
-from sonqld.learning import StreamLearner, stream_seed
+from sonqld.learning import StreamLearner, pool_key, stream_seed
 
 
 class Plant(Protocol):
@@ -37,9 +38,14 @@ class Plant(Protocol):
 
 
 def make_learner(
-    cfg: AppConfig, behaviour: Behaviour, dof: str, core: dict[str, Any] | None = None
+    cfg: AppConfig,
+    behaviour: Behaviour,
+    dof: str,
+    core: dict[str, Any] | None = None,
+    pooled: bool = False,
 ) -> StreamLearner:
-    """The learner of one DOF's stream, seeded as `sonqld learn` seeds it.
+    """The learner of one DOF's stream (or of its fleet's pool), seeded as `sonqld learn`
+    seeds it.
 
     `core` overrides fields of the core's `SONQLConfig` that the app config does not carry
     (benchmarks screening core options).
@@ -48,7 +54,8 @@ def make_learner(
     sc = cfg.sonql(behaviour, dof)
     if core:
         sc = SONQLConfig.model_validate(sc.model_dump() | core)
-    return StreamLearner(sc, stream_seed(cfg.learner.seed, key), cfg.learner.device)
+    name = pool_key(cfg.behavior, dof) if pooled else key
+    return StreamLearner(sc, stream_seed(cfg.learner.seed, name), cfg.learner.device)
 
 
 @dataclass
@@ -69,6 +76,10 @@ def record(run: LearningRun, decision: Decision) -> None:
             run.avg20.setdefault(dof, []).append(t.avg_reward_20)
 
 
+Learners = dict[str, StreamLearner]
+"""A robot's learners, per learnt DOF."""
+
+
 def learn(
     cfg: AppConfig,
     plant: Plant,
@@ -78,27 +89,57 @@ def learn(
     core: dict[str, Any] | None = None,
 ) -> LearningRun:
     """`ticks` control ticks of on-line learning on the plant seeded `seed`."""
-    behaviour = cfg.behaviour()
-    reading = plant.reset(seed)
-    ctl = Controller(cfg, behaviour)
-    learners = {dof: make_learner(cfg, behaviour, dof, core) for dof in ctl.learnt}
-    run = LearningRun()
-    for _ in range(ticks):
-        ctl.accept(reading)
-        for dof, sample in (ctl.sense(reading) or {}).items():
-            learner = learners[dof]
-            learner.add(sample)
-            for _ in range(sweeps):
-                learner.sweep()
-            w = learner.weights()
-            ctl.install_weights(dof, check_weights(w, learner.sonql.config), w.version, w.stamp)
-        decision = ctl.act(0.0)
-        record(run, decision)
-        reading = plant.step(decision.command)
-    for dof, learner in learners.items():
-        run.layers[dof] = check_weights(learner.weights(), learner.sonql.config)
-        run.db_size[dof] = learner.db_size
-    return run
+    return learn_fleet([cfg], [plant], [seed], ticks, sweeps, core=core)[0]
+
+
+def learn_fleet(
+    cfgs: list[AppConfig],
+    plants: list[Plant],
+    seeds: list[int],
+    ticks: int,
+    sweeps: int,
+    *,
+    pooled: bool = False,
+    core: dict[str, Any] | None = None,
+    after_tick: Callable[[int, list[Learners]], None] | None = None,
+) -> list[LearningRun]:
+    """Robots learning side by side (`cfgs`: each one's config, `sonqld.fleet.robot_config`),
+    tick by tick and robot by robot, as a lock-step fleet does over Zenoh: each robot its own
+    learners, or (`pooled`) one per DOF fed by all of them, whose weights every robot takes
+    at once. `after_tick(tick, learners)` sees each robot's learners after every tick."""
+    behaviour = cfgs[0].behaviour()
+    readings = [plant.reset(seed) for plant, seed in zip(plants, seeds, strict=True)]
+    ctls = [Controller(cfg, behaviour) for cfg in cfgs]
+    if pooled:
+        pool = {dof: make_learner(cfgs[0], behaviour, dof, core, pooled) for dof in ctls[0].learnt}
+        learners = [pool] * len(cfgs)
+    else:
+        learners = [
+            {dof: make_learner(cfg, behaviour, dof, core) for dof in ctls[0].learnt} for cfg in cfgs
+        ]
+    runs = [LearningRun() for _ in cfgs]
+    for tick in range(ticks):
+        for i, ctl in enumerate(ctls):
+            ctl.accept(readings[i])
+            for dof, sample in (ctl.sense(readings[i]) or {}).items():
+                learner = learners[i][dof]
+                learner.take(sample, feed=cfgs[i].robot if pooled else "")
+                for _ in range(sweeps):
+                    learner.sweep()
+                w = learner.weights()
+                layers = check_weights(w, learner.sonql.config)
+                for c in ctls if pooled else [ctl]:
+                    c.install_weights(dof, layers, w.version, w.stamp)
+            decision = ctl.act(0.0)
+            record(runs[i], decision)
+            readings[i] = plants[i].step(decision.command)
+        if after_tick is not None:
+            after_tick(tick, learners)
+    for run, own in zip(runs, learners, strict=True):
+        for dof, learner in own.items():
+            run.layers[dof] = check_weights(learner.weights(), learner.sonql.config)
+            run.db_size[dof] = learner.db_size
+    return runs
 
 
 def greedy(cfg: AppConfig, layers: dict[str, Layers]) -> Controller:

@@ -64,7 +64,7 @@ from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
 from sonqld.core import LearningSettings, SONQLConfig
 from sonqld.core.returns import NStepFolder
 from sonqld.identity import Follower, Gate, source_of
-from sonqld.learning import Feed, StreamLearner, stream_seed
+from sonqld.learning import Feed, StreamLearner, pool_key, stream_seed
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
 
@@ -243,7 +243,7 @@ class Learner:
     ) -> StreamLearner:
         """A fresh database and network, seeded by its stream, or by its pool (not by
         whichever robot came first)."""
-        name = f"sonql/*/{sid.behavior}/{sid.dof}/samples" if pooled else key
+        name = pool_key(sid.behavior, sid.dof) if pooled else key
         make = self.cfg.learner
         return StreamLearner(config, stream_seed(make.seed, name), make.device)
 

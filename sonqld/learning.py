@@ -30,6 +30,11 @@ def stream_seed(base: int, key: str) -> int:
     return base * 1_000_003 + zlib.crc32(key.encode())
 
 
+def pool_key(behavior: str, dof: str) -> str:
+    """What a fleet's pool is seeded by (`stream_seed`): its samples' key, any robot."""
+    return f"sonql/*/{behavior}/{dof}/samples"
+
+
 class GoodState:
     """A copy of a SONQL learner's weights and database as the last good sweep left them."""
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from test_integration import run_demo
 
-from plant_sim.uris.node import robot_seed
+from sonqld.fleet import robot_seed
 
 DEMO = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
 

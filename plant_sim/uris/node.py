@@ -52,6 +52,7 @@ from schemas import (
     validate_name,
 )
 from sonqld.bus import detected_publisher
+from sonqld.fleet import robot_seed
 from sonqld.identity import Follower, feed, source_of, watch
 from sonqld.rejections import Rejections
 from sonqld.sdnotify import notify, watchdog_interval
@@ -216,16 +217,6 @@ class PlantRunner:
         return woke
 
 
-ROBOT_SEED_STRIDE = 10_000
-"""Robot i of a fleet node is seeded `seed + i * ROBOT_SEED_STRIDE`: robot 0 is the single
-robot's run, and fleets of neighbouring seeds share no robot."""
-
-
-def robot_seed(seed: int | None, index: int) -> int | None:
-    """The plant seed of robot `index` of a node started with `seed`."""
-    return None if seed is None else seed + index * ROBOT_SEED_STRIDE
-
-
 class _RobotNode:
     """One robot's plant on a shared session: its simulator, keys, commander and token."""
 
@@ -327,7 +318,7 @@ async def serve(
     nodes: list[_RobotNode] = []
     try:
         for i, name in enumerate(names):
-            seed_i = robot_seed(seed, i)
+            seed_i = None if seed is None else robot_seed(seed, i)
             nodes.append(
                 _RobotNode(session, name, cfg, seed_i, rejected, count, ping, time_scale, spin)
             )
