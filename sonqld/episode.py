@@ -10,7 +10,7 @@ score the learnt policy greedily. Any behaviour, any `Plant`: URIS's is
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -94,7 +94,7 @@ def learn(
 
 def learn_fleet(
     cfgs: list[AppConfig],
-    plants: list[Plant],
+    plants: Sequence[Plant],
     seeds: list[int],
     ticks: int,
     sweeps: int,

@@ -1,0 +1,187 @@
+"""What shared learning buys a URIS fleet: simulated time until the greedy policy reaches 90 %
+of PD, per robot against pooled, for fleets of N robots.
+
+For every seed and N: the fleet learns in deterministic lock-step in-process
+(`sonqld.episode.learn_fleet`, what `sonqld demo --robots N --lock-step K [--shared]` does over
+Zenoh, K the config's sweeps per sample), robot i with its own tank, target motion and
+exploration (`sonqld.fleet.robot_seed`). Every `--every` ticks robot 0's greedy policy (its
+own network, or the pool's) acts for 400 samples on robot 0's target motion, against PD on
+the same motion. The time to 90 % is the first check from which every later check stays at
+or above 90 % of PD (censored at the run's end: reported as None). Per-robot learning does
+not depend on N (each robot learns from its own samples alone), so it is run once, at the
+largest N: robot 0's time is the per-robot figure, and the time until all of the first N
+robots have reached 90 % is the fleet's.
+
+    .venv/bin/python bench/fleet_learning.py --seeds 300-309 \
+        --out docs/results-data/fleet-learning.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from plant_sim.uris.config import UrisConfig
+from plant_sim.uris.node import UrisPlant
+from plant_sim.uris.pd import evaluate as evaluate_pd
+from sonqld import episode
+from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+from sonqld.control import check_weights
+from sonqld.fleet import robot_config, robot_names, robot_seed
+
+EVAL_SAMPLES = 400
+TARGET = 0.9
+
+
+def seeds_arg(text: str) -> list[int]:
+    """`300-309` or `300,305`."""
+    if "-" in text:
+        first, last = map(int, text.split("-"))
+        return list(range(first, last + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def first_time_to_stay(ticks: list[int], ratios: list[float]) -> int | None:
+    """The first checked tick from which every ratio is ≥ TARGET; None if the last is not."""
+    reached: int | None = None
+    for tick, ratio in zip(ticks, ratios, strict=True):
+        if ratio < TARGET:
+            reached = None
+        elif reached is None:
+            reached = tick
+    return reached
+
+
+def trial(
+    config: str, dof: str, seed: int, n: int, pooled: bool, ticks: int, every: int
+) -> dict[str, Any]:
+    """One fleet of `n` robots: per checked robot, the ratio to PD at every check."""
+    torch.set_num_threads(1)
+    base = load(Path(config), {"daemon": {"seed": seed}, "learner": {"seed": seed}})
+    names = robot_names(base.robot, n)
+    cfgs = [robot_config(base, name, i) for i, name in enumerate(names)]
+    seeds = [robot_seed(seed, i) for i in range(n)]
+    checked = [0] if pooled else list(range(n))  # a pool's policy is robot 0's
+    pd = {i: evaluate_pd(UrisConfig(), seeds[i], EVAL_SAMPLES)[dof] for i in checked}
+    ratios: dict[int, list[float]] = {i: [] for i in checked}
+    at: list[int] = []
+
+    def check(tick: int, learners: list[episode.Learners]) -> None:
+        if (tick + 1) % every:
+            return
+        at.append(tick + 1)
+        for i in checked:
+            ln = learners[i][dof]
+            layers = {dof: check_weights(ln.weights(), ln.sonql.config)}
+            greedy = episode.evaluate(cfgs[i], UrisPlant(), seeds[i], EVAL_SAMPLES, layers)
+            ratios[i].append(greedy[dof] / pd[i])
+
+    sweeps = base.learner.sweeps_per_sample or 3
+    plants = [UrisPlant() for _ in range(n)]
+    start = time.perf_counter()
+    runs = episode.learn_fleet(cfgs, plants, seeds, ticks, sweeps, pooled=pooled, after_tick=check)
+    return {
+        "seed": seed,
+        "robots": n,
+        "pooled": pooled,
+        "ticks_checked": at,
+        "ratios": {str(i): r for i, r in ratios.items()},
+        "time_to_90": {str(i): first_time_to_stay(at, r) for i, r in ratios.items()},
+        "db_size": runs[0].db_size[dof],
+        "wall_seconds": time.perf_counter() - start,
+    }
+
+
+def summary(times: list[int | None], ticks: int) -> dict[str, Any]:
+    """Median and quartiles of the time to 90 %, a run that never stayed there counted as
+    beyond the run (so the median is honest while fewer than half are censored)."""
+    censored = [ticks + 1 if t is None else t for t in times]
+    q = (
+        statistics.quantiles(censored, n=4, method="inclusive")
+        if len(censored) > 1
+        else censored * 3
+    )
+    return {
+        "median_ticks": statistics.median(censored),
+        "quartiles": [q[0], q[2]],
+        "reached": sum(t is not None for t in times),
+        "runs": len(times),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dof", default="yaw", choices=["yaw", "x"])
+    parser.add_argument("--config", type=Path, help="default deploy/config/uris-DOF.toml")
+    parser.add_argument("--seeds", type=seeds_arg, default=seeds_arg("300-309"))
+    parser.add_argument("--robots", default="1,2,4,8", help="fleet sizes (default 1,2,4,8)")
+    parser.add_argument("--ticks", type=int, default=400)
+    parser.add_argument("--every", type=int, default=20, help="ticks between greedy checks")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    config = str(args.config or CONFIG_DIR / f"uris-{args.dof}.toml")
+    sizes = sorted(int(n) for n in args.robots.split(","))
+    jobs = [(s, n, True) for s in args.seeds for n in sizes if n > 1]
+    jobs += [(s, sizes[-1], False) for s in args.seeds]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = [
+            pool.submit(trial, config, args.dof, s, n, p, args.ticks, args.every)
+            for s, n, p in jobs
+        ]
+        trials = [f.result() for f in futures]
+    apart = [t for t in trials if not t["pooled"]]
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for n in sizes:
+        own = [t["time_to_90"]["0"] for t in apart]
+        every = [
+            None
+            if any(t["time_to_90"][str(i)] is None for i in range(n))
+            else max(t["time_to_90"][str(i)] for i in range(n))
+            for t in apart
+        ]
+        pooled = (
+            own
+            if n == 1
+            else [t["time_to_90"]["0"] for t in trials if t["pooled"] and t["robots"] == n]
+        )
+        table[str(n)] = {
+            "per_robot": summary(own, args.ticks),
+            "per_robot_all_reached": summary(every, args.ticks),
+            "pooled": summary(pooled, args.ticks),
+        }
+    result = {
+        "dof": args.dof,
+        "config": config,
+        "seeds": args.seeds,
+        "ticks": args.ticks,
+        "every": args.every,
+        "sample_time": AppConfig().sample_time,
+        "wall_seconds": time.perf_counter() - start,
+        "table": table,
+        "trials": trials,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"{args.dof}, seeds {args.seeds[0]}..{args.seeds[-1]}, checks every {args.every} ticks")
+    print("N  per robot (robot 0)   all N robots (per robot)   pooled (robot 0)")
+    for size, row in table.items():
+        cells = []
+        for k in ("per_robot", "per_robot_all_reached", "pooled"):
+            r = row[k]
+            q = r["quartiles"]
+            cells.append(f"{r['median_ticks']:>5} [{q[0]}, {q[1]}] {r['reached']}/{r['runs']}")
+        print(f"{size:<2} " + "   ".join(cells))
+    print(f"wall {result['wall_seconds']:.0f} s; ticks of {result['sample_time']} s")
+
+
+if __name__ == "__main__":
+    main()
