@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +31,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=20_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--override", type=json.loads, default={}, help="JSON: config fields")
+    parser.add_argument(
+        "--json", type=Path, help="write the run's summary (per-trial figures) here"
+    )
     args = parser.parse_args()
     config = SONQLConfig.model_validate(MOUNTAIN_CAR.model_dump() | args.override)
     start = time.perf_counter()
@@ -42,6 +46,9 @@ def main() -> None:
         f"{' ' + json.dumps(args.override) if args.override else ''}: {wall:.1f} s wall"
     )
     s = run.summary()
+    if args.json is not None:
+        s |= {"wall_s": round(wall, 1), "seed": args.seed, "override": args.override}
+        args.json.write_text(json.dumps(s, indent=1))
     print(
         f"fresh starts ({s['fresh_episodes']} a trial): {s['mean']:.2f} ± {s['std_error']:.2f} "
         f"(standard error), std {s['std']:.2f}, median {s['median']:.2f}, worst {s['worst']:.1f}, "

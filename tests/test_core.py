@@ -329,6 +329,27 @@ def test_clipped_targets_keep_q_within_what_a_bounded_reward_allows() -> None:
     assert peaks["clipped"] <= 10.5 < peaks["plain"], peaks
 
 
+def test_the_portable_build_matches_torch(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The build without -march=native or FMAs (the one that gives every CPU the same bits)."""
+    monkeypatch.setenv("SONQLD_NATIVE_PORTABLE", "1")
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    native.load.cache_clear()
+    try:
+        assert "-march=native" not in native.flags()
+        cfg = config(hidden=(15, 15), density=0.35, learning_rate=3e-3, td_clip=0.3)
+        compiled, plain = (filled(cfg, n_nets=3, n=130, compiled=c) for c in (True, False))
+        assert compiled.compiled and list(tmp_path.rglob("batch_step-*.so"))
+        for _ in range(20):
+            td = [agent.learn() for agent in (compiled, plain)]
+            np.testing.assert_allclose(td[0], td[1], rtol=1e-4)
+        np.testing.assert_allclose(
+            flat(compiled.online_layers()), flat(plain.online_layers()), atol=2e-5
+        )
+    finally:
+        native.load.cache_clear()
+
+
 def test_without_a_c_compiler_the_batch_step_stays_on_torch(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:

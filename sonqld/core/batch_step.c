@@ -11,7 +11,8 @@
    matrices of `torch_network.augment` (in + 1 rows, the last one the bias; hidden layers
    carry a constant unit), row-major (trials, in, out).
 
-   Compiled by `native.py` with gcc's vector extensions; no libraries, no allocation; the
+   Compiled by `native.py` with gcc's vector extensions only (no intrinsics: the same source
+   builds for x86-64 and aarch64); no libraries, no allocation; the
    work buffers are thread-local, so threads may step different learners at once. */
 
 #include <stdint.h>
@@ -28,13 +29,10 @@ typedef int32_t vi __attribute__((vector_size(4 * LANES)));
 
 static inline vf splat(float x) { return (vf){0} + x; }
 
-#ifdef __AVX__
-static inline vf vmin(vf a, vf b) { return __builtin_ia32_minps256(a, b); }
-static inline vf vmax(vf a, vf b) { return __builtin_ia32_maxps256(a, b); }
-#else /* a comparison gives −1 (all bits) where true */
+/* No architecture's intrinsics: a comparison gives −1 (all bits) where true; for numbers this
+   is what x86's minps/maxps give, and gcc emits them (or NEON's) where the target has them. */
 static inline vf vmin(vf a, vf b) { vi m = a < b; return (vf)(((vi)a & m) | ((vi)b & ~m)); }
 static inline vf vmax(vf a, vf b) { vi m = a > b; return (vf)(((vi)a & m) | ((vi)b & ~m)); }
-#endif
 
 /* tanh as Eigen's rational minimax approximation (degree 13 over 6), within 3e-7. */
 static inline vf vtanh(vf x) {

@@ -30,6 +30,17 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("batch_step.c")
 FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-fno-math-errno")
+PORTABLE_FLAGS = ("-O3", "-shared", "-fPIC", "-fno-math-errno", "-ffp-contract=off")
+"""With $SONQLD_NATIVE_PORTABLE set: the architecture's baseline and no fused multiply-adds,
+so every CPU (x86-64, aarch64) computes the same bits; slower than the -march=native build,
+whose FMAs round differently (single trials follow the last bits; their statistics do not).
+CI builds and tests this one too (tests/test_core.py)."""
+
+
+def flags() -> tuple[str, ...]:
+    return PORTABLE_FLAGS if os.environ.get("SONQLD_NATIVE_PORTABLE") else FLAGS
+
+
 MAX_UNITS = 64
 MAX_LAYERS = 3
 """batch_step.c's MAX_UNITS and MAX_LAYERS: `supports` says no before the C side would."""
@@ -48,7 +59,7 @@ def _build(compiler: str, library: Path) -> bool:
     with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
         built = Path(tmp) / library.name
         result = subprocess.run(
-            [compiler, *FLAGS, "-o", str(built), str(SOURCE)],
+            [compiler, *flags(), "-o", str(built), str(SOURCE)],
             capture_output=True,
             text=True,
             check=False,
@@ -73,7 +84,7 @@ def load() -> ctypes.CDLL | None:
         return None
     source = SOURCE.read_bytes()
     key = hashlib.sha1(
-        source + " ".join(FLAGS).encode() + compiler.encode() + _cpu_signature().encode()
+        source + " ".join(flags()).encode() + compiler.encode() + _cpu_signature().encode()
     ).hexdigest()[:16]
     library = cache_dir() / f"batch_step-{key}.so"
     try:
