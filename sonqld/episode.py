@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from schemas import StreamId, StreamTopic, stream_key
+from schemas import LearningSample, StreamId, StreamTopic, stream_key
 from sonqld.appconfig import AppConfig
 from sonqld.contract import Behaviour
 from sonqld.control import Controller, Decision, check_weights
@@ -66,6 +66,8 @@ class LearningRun:
     avg20: dict[str, list[float]] = field(default_factory=dict)
     layers: dict[str, Layers] = field(default_factory=dict)
     db_size: dict[str, int] = field(default_factory=dict)
+    samples: dict[str, list[LearningSample]] = field(default_factory=dict)
+    """What the daemon sent the learner, in order (what bench/fleet_scale.py replays)."""
 
 
 def record(run: LearningRun, decision: Decision) -> None:
@@ -122,6 +124,7 @@ def learn_fleet(
         for i, ctl in enumerate(ctls):
             ctl.accept(readings[i])
             for dof, sample in (ctl.sense(readings[i]) or {}).items():
+                runs[i].samples.setdefault(dof, []).append(sample)
                 learner = learners[i][dof]
                 learner.take(sample, feed=cfgs[i].robot if pooled else "")
                 for _ in range(sweeps):
