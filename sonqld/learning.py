@@ -257,9 +257,12 @@ class StreamLearner:
     def snapshot(self, prefix: str) -> dict[str, Any]:
         """Everything a restart needs, bit for bit, as checkpoint entries named `prefix`*."""
         q, db = self.sonql, self.sonql.db
-        out: dict[str, Any] = {f"{prefix}db/{n}": getattr(db, n) for n in db.ARRAYS}
-        out |= {f"{prefix}w/{i}": w.detach().cpu().numpy() for i, w in enumerate(q.weights)}
-        out |= {f"{prefix}avg/{i}": a.detach().cpu().numpy() for i, a in enumerate(q.average)}
+        out: dict[str, Any] = {f"{prefix}db/{n}": getattr(db, n).copy() for n in db.ARRAYS}
+        # Copies: on the CPU `.numpy()` shares the live tensors, which learning changes in place.
+        out |= {f"{prefix}w/{i}": w.detach().cpu().numpy().copy() for i, w in enumerate(q.weights)}
+        out |= {
+            f"{prefix}avg/{i}": a.detach().cpu().numpy().copy() for i, a in enumerate(q.average)
+        }
         out[f"{prefix}updates"] = q.updates
         out[f"{prefix}meta"] = {
             "config": q.config.model_dump(mode="json"),

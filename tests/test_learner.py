@@ -8,6 +8,8 @@ from contextlib import ExitStack
 from itertools import pairwise
 from pathlib import Path
 
+import numpy as np
+import pytest
 import zenoh
 from learning_defaults import dof_config, sonql_config
 from procs import STREAM, Rig, wait_for
@@ -16,8 +18,9 @@ from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.node import UrisPlant
 from schemas import LearningSample, StreamTopic, Weights, decode, encode, stream_key
 from sonqld import bus, episode
-from sonqld.appconfig import AppConfig
+from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.control import check_weights
+from sonqld.core import native
 from sonqld.learning import StreamLearner, stream_seed
 
 
@@ -189,3 +192,28 @@ def test_a_pool_counts_each_robots_sequence_apart_and_stamps_each_robots_weights
     assert {n: f.state() for n, f in restored.feeds.items()} == {
         n: f.state() for n, f in ln.feeds.items()
     }
+
+
+def test_the_torch_batch_step_a_gpu_learner_runs_learns_and_checkpoints_on_the_cpu(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A CUDA learner cannot use the compiled kernel: it runs the torch batch step. That path,
+    on the CPU device, learns the lock-step run as the kernel does (to float rounding),
+    publishes checkable weights and restores from its snapshot bit for bit."""
+    cfg = load(CONFIG_DIR / "uris-yaw.toml")
+    kernel = episode.learn(cfg, UrisPlant(UrisConfig()), seed=4, ticks=120, sweeps=2)
+    monkeypatch.setattr(native, "supports", lambda weights: False)
+    plain = episode.learn(cfg, UrisPlant(UrisConfig()), seed=4, ticks=120, sweeps=2)
+    ln = episode.make_learner(cfg, cfg.behaviour(), Dof.YAW)
+    assert not ln.sonql.compiled and ln.sonql.device.type == "cpu"
+    assert plain.db_size == kernel.db_size
+    for (wa, ba), (wb, bb) in zip(plain.layers[Dof.YAW], kernel.layers[Dof.YAW], strict=True):
+        assert np.allclose(wa, wb, atol=1e-4) and np.allclose(ba, bb, atol=1e-4)
+    for s in plain.samples[Dof.YAW]:
+        ln.take(s)
+        ln.sweep()
+    twin = episode.make_learner(cfg, cfg.behaviour(), Dof.YAW)
+    twin.restore(ln.snapshot("s0/"), "s0/")
+    assert ln.sweep() == twin.sweep()
+    assert encode(ln.weights()) == encode(twin.weights())
+    check_weights(ln.weights(), ln.sonql.config)
