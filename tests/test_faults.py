@@ -159,7 +159,7 @@ def test_sigterm_stops_each_cleanly_within_a_second_with_a_final_checkpoint(
         assert rc == 0 and took < 1.0, f"{role}: rc {rc} after {took:.2f} s"
     (last,) = rig.checkpoints()
     payload, _ = read_checkpoint(last)
-    assert payload["s0/meta"]["received"] > 0 and learner.returncode == 0
+    assert payload["s0/meta"]["feeds"][""]["received"] > 0 and learner.returncode == 0
 
 
 def test_sighup_reloads_live_fields_and_admin_controls_both_processes(
