@@ -309,10 +309,14 @@ class Daemon:
                     self.on_weights, dof, layers, msg.version, msg.stamp, published, new
                 )
 
-            def refuse() -> None:
-                self.rejections.add(f"weights/{dof}:foreign_source")
+            source = source_of(sample)
+            follower = self.learners[dof].follower
 
-            self.learners[dof].offer(source_of(sample), time.monotonic(), deliver, refuse)
+            def refuse() -> None:
+                if not follower.has_token(source):  # a standby learner is no stranger
+                    self.rejections.add(f"weights/{dof}:foreign_source")
+
+            self.learners[dof].offer(source, time.monotonic(), deliver, refuse)
 
         return callback
 

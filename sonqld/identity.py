@@ -78,6 +78,11 @@ class Follower:
             if self._tokens[source] <= 0:
                 del self._tokens[source]
 
+    def has_token(self, source: str) -> bool:
+        """Whether `source` holds a live token (an identity, followed or not)."""
+        with self._lock:
+            return source in self._tokens
+
     def would_follow(self, source: str) -> bool:
         """Whether `source` would be followed if its token came now (a message that outran
         it is worth holding; see `Gate`)."""

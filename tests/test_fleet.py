@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from procs import SONQLD, WAIT_S, Rig, wait_for
 from test_integration import run_demo
 
 from sonqld.fleet import robot_seed
@@ -56,3 +59,47 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
     assert all(n > 40 for n in seen), seen  # more than any one robot could have sent
     curves = [r["reward_curve"]["yaw"]["avg20"] for r in pooled["robots"].values()]
     assert curves[0] != curves[1] != curves[2]  # three tanks, three target motions
+
+
+def test_a_standby_learner_takes_over_the_stream_of_one_that_dies(
+    tmp_path: Path, stack: ExitStack
+) -> None:
+    """Two learners on the same streams (each its own checkpoints): both learn every sample,
+    the daemon follows one. Whichever dies, the daemon follows the other at once, its
+    weights' versions counting afresh, and learning goes on with no process restarted."""
+    rig = Rig(stack, tmp_path)
+    first = rig.start("learner")
+    data = rig.cfg.model_dump(mode="json")
+    data["learner"]["checkpoint_dir"] = str(tmp_path / "standby")
+    standby = tmp_path / "standby.json"
+    standby.write_text(json.dumps(data))
+    log = stack.enter_context((tmp_path / "standby.log").open("wb"))
+    second = subprocess.Popen(
+        [*SONQLD, "learn", "--config", str(standby)], stdout=log, stderr=subprocess.STDOUT
+    )
+    stack.callback(second.kill)
+    up = "learner up on"  # its token is on the key the first one holds: its log says
+    wait_for(lambda: up in (tmp_path / "standby.log").read_text(), "the standby learner up")
+    rig.start("daemon")
+    rig.start("plant")
+
+    def acting() -> int:
+        t = rig.seen.last("telemetry")
+        return t.weights_version if t is not None and t.mode == "learning" else 0
+
+    wait_for(lambda: acting() > 5, "the daemon acting on learnt weights")
+    for learner in (first, second):
+        ticks = rig.seen.last("telemetry").tick
+        learner.kill()  # SIGKILL: no goodbye but the token's end
+        learner.wait(WAIT_S)
+        wait_for(lambda t=ticks: rig.seen.last("telemetry").tick > t + 100, "100 ticks on")
+        if learner is first:
+            assert rig.seen.last("telemetry").learner_alive  # the standby's token is there
+            version = acting()
+            wait_for(lambda v=version: acting() > v, "weights still coming")
+    t = rig.seen.last("telemetry")
+    # The first weights, then the standby's when the kill was of the learner it followed.
+    assert rig.log("daemon").count("following a new learner") == 2
+    assert not any("foreign_source" in k for k in t.rejections)  # a standby is no stranger
+    assert not t.learner_alive and t.mode == "learning"  # both gone: the last weights act
+    assert rig.procs["daemon"].poll() is None and rig.procs["plant"].poll() is None
