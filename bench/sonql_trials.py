@@ -43,7 +43,9 @@ def main() -> None:
     wall = time.perf_counter() - start
     print(
         f"{args.trials} trials x {args.iterations} iterations, seed {args.seed}"
-        f"{' ' + json.dumps(args.override) if args.override else ''}: {wall:.1f} s wall"
+        f"{' ' + json.dumps(args.override) if args.override else ''}: {wall:.1f} s wall; "
+        f"in the workers {run.eval_s:.1f} s evaluation phases (500-episode and 10k fixed), "
+        f"{run.score_s:.1f} s scoring on the fresh starts"
     )
     s = run.summary()
     if args.json is not None:

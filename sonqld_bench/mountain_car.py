@@ -87,6 +87,10 @@ class SonqlRun:
     """Per trial: the standard error of `final_fresh` (episode lengths' std / √n)."""
     fresh_episodes: int = 0
     wall_s: float = 0.0
+    eval_s: float = 0.0
+    """Seconds in the 500-episode evaluation phases and the fixed-set run (summed over workers)."""
+    score_s: float = 0.0
+    """Seconds scoring the final policies on the fresh starts (summed over workers)."""
     layers: list[tuple[NDArray[np.float32], NDArray[np.float32]]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
@@ -130,6 +134,8 @@ class SonqlRun:
                 "mean_curve": np.asarray(self.db_sizes).mean(axis=1).round(1).tolist(),
             },
             "wall_s": round(self.wall_s, 2),
+            "eval_s": round(self.eval_s, 2),
+            "score_s": round(self.score_s, 2),
         }
 
 
@@ -170,6 +176,7 @@ def train_sonql(
             p[restart], v[restart] = mc.random_starts(rng, int(restart.sum()))
             steps[restart] = 0
         if it % eval_every == 0 or it == iterations:
+            t_eval = time.perf_counter()
             sp, sv = mc.random_starts(rng, n_trials * eval_episodes)
             lengths = greedy_lengths(
                 agent.greedy_layers(),
@@ -181,14 +188,18 @@ def train_sonql(
             run.updates.append(float(agent.updates.mean()))
             run.lengths.append(lengths.mean(axis=1).tolist())
             run.db_sizes.append(agent.db.sizes().tolist())
+            run.eval_s += time.perf_counter() - t_eval
         if progress is not None:
             progress(1)
     run.layers = agent.greedy_layers()
+    t_eval = time.perf_counter()
     fp, fv = fixed_starts(final_episodes)
     final = greedy_lengths(
         run.layers, config, np.tile(fp, (n_trials, 1)), np.tile(fv, (n_trials, 1))
     )
     run.final_10k = final.mean(axis=1).tolist()
+    run.eval_s += time.perf_counter() - t_eval
+    t_score = time.perf_counter()
     run.fresh_episodes = fresh_episodes
     for trial in range(n_trials):
         sp, sv = fresh_starts((seed, FRESH_STREAM, trial), fresh_episodes)
@@ -196,6 +207,7 @@ def train_sonql(
         lengths = greedy_lengths(one, config, sp[None], sv[None])
         run.final_fresh.append(float(lengths.mean()))
         run.final_fresh_se.append(float(lengths.std(ddof=1) / np.sqrt(fresh_episodes)))
+    run.score_s = time.perf_counter() - t_score
     run.wall_s = time.perf_counter() - start
     return run
 
@@ -274,6 +286,8 @@ def train_sonql_parallel(
     merged.final_fresh = list(chain.from_iterable(r.final_fresh for r in runs))
     merged.final_fresh_se = list(chain.from_iterable(r.final_fresh_se for r in runs))
     merged.fresh_episodes = runs[0].fresh_episodes
+    merged.eval_s = sum(r.eval_s for r in runs)
+    merged.score_s = sum(r.score_s for r in runs)
     merged.layers = [
         (
             np.concatenate([r.layers[i][0] for r in runs]),

@@ -131,7 +131,10 @@ def run_mountain_car(
 
     for name, policy in (("forward", forward), ("random", uniform)):
         n = min(trials, 10)
-        lengths = np.array(bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES, fresh=True))
+        # fixed policies: FRESH_EPISODES fresh starts in all, split over the n trials
+        lengths = np.array(
+            bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES // n, fresh=True)
+        )
         fixed = np.array(bench.fixed_policy_lengths(policy, n, seed))
         methods[name] = {
             "mean": float(lengths.mean()),
