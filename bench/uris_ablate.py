@@ -1,6 +1,7 @@
 """Parity ablation screen: bench/uris_parity.py's trial with any config override, one line per seed.
 
-    .venv/bin/python bench/uris_ablate.py NAME DOF SWEEPS SEEDS [DOF_OVR] [TOP_OVR] [CORE_OVR]
+    .venv/bin/python bench/uris_ablate.py [--plant FILE] NAME DOF SWEEPS SEEDS \
+        [DOF_OVR] [TOP_OVR] [CORE_OVR]
 
 SEEDS is a count (0..N-1) or a comma list; DOF_OVR a JSON object merged into the learnt
 DOF's learning settings, its [dofs.*.learning] table (e.g. '{"averaging": 0.99}'), TOP_OVR one
@@ -12,6 +13,9 @@ SONQLConfig alone, the daemon's left as the config says (`sonqld.episode.learn`'
 Learning as `sonqld.episode.learn` (lock-step, SWEEPS per sample, 400 ticks), then the greedy
 policy 400 samples on the same plant seed against the PD reference (default UrisConfig, so
 the PD and the task's reward are never changed). Prints `RESULT ...` with the seeds >= 90 %.
+DOF names the config, deploy/config/uris-DOF.toml (`yaw`, `x`, `both`, `yaw-paper`, ...).
+`--plant FILE` runs learning, the greedy policy and the PD reference on that UrisConfig
+instead (a sensitivity screen of the simulator: a different task, the same reward).
 """
 
 from __future__ import annotations
@@ -56,36 +60,44 @@ def trial_config(
 
 def main() -> None:
     torch.set_num_threads(1)
-    name, dof, sweeps, seed_arg = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
-    dof_overrides = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
-    top_overrides = json.loads(sys.argv[6]) if len(sys.argv) > 6 else {}
-    core_overrides = json.loads(sys.argv[7]) if len(sys.argv) > 7 else {}
+    argv = sys.argv[1:]
+    uris = UrisConfig()
+    if argv[:1] == ["--plant"]:
+        uris = UrisConfig.from_file(argv[1])
+        argv = argv[2:]
+    name, dof, sweeps, seed_arg = argv[0], argv[1], int(argv[2]), argv[3]
+    dof_overrides = json.loads(argv[4]) if len(argv) > 4 else {}
+    top_overrides = json.loads(argv[5]) if len(argv) > 5 else {}
+    core_overrides = json.loads(argv[6]) if len(argv) > 6 else {}
     seeds = [int(s) for s in seed_arg.split(",")] if "," in seed_arg else list(range(int(seed_arg)))
     base = load(CONFIG_DIR / f"uris-{dof}.toml")
-    uris = UrisConfig()
-    ratios = []
+    learnt_dofs = base.learnt(base.behaviour())
+    ratios: dict[str, list[float]] = {d: [] for d in learnt_dofs}
     t0 = time.time()
     for seed in seeds:
         cfg = trial_config(base, seed, dof_overrides, top_overrides)
         learnt = episode.learn(cfg, UrisPlant(uris), seed, 400, sweeps, core_overrides)
         greedy = episode.evaluate(cfg, UrisPlant(uris), seed, 400, learnt.layers)
         pd = evaluate_pd(uris, seed, 400)
-        d = cfg.learnt(cfg.behaviour())[0]
-        ratios.append(100 * greedy[d] / pd[d])
-        online = episode.mean(learnt.rewards[d][-100:])
+        cells = []
+        for d in learnt_dofs:
+            ratios[d].append(100 * greedy[d] / pd[d])
+            online = episode.mean(learnt.rewards[d][-100:])
+            tag = f"{d} " if len(learnt_dofs) > 1 else ""
+            cells.append(
+                f"{tag}{ratios[d][-1]:.0f} % of PD, db {learnt.db_size[d]}, on-line {online:+.2f}"
+            )
+        print(f"{name} seed {seed}: {'; '.join(cells)}, {time.time() - t0:.0f} s", flush=True)
+    for d in learnt_dofs:
+        r = ratios[d]
+        tag = f" {d}" if len(learnt_dofs) > 1 else ""
         print(
-            f"{name} seed {seed}: {ratios[-1]:.0f} % of PD, db {learnt.db_size[d]}, "
-            f"on-line {online:+.2f}, {time.time() - t0:.0f} s",
+            f"RESULT {name} {dof}{tag} sweeps {sweeps} {dof_overrides} {top_overrides}"
+            f" {core_overrides}: {sum(x >= 90 for x in r)}/{len(r)}"
+            f" median {statistics.median(r):.0f} per-seed {[round(x) for x in r]}"
+            f" ({time.time() - t0:.0f} s)",
             flush=True,
         )
-    ok = sum(r >= 90 for r in ratios)
-    print(
-        f"RESULT {name} {dof} sweeps {sweeps} {dof_overrides} {top_overrides} {core_overrides}:"
-        f" {ok}/{len(ratios)}"
-        f" median {statistics.median(ratios):.0f} per-seed {[round(r) for r in ratios]}"
-        f" ({time.time() - t0:.0f} s)",
-        flush=True,
-    )
 
 
 if __name__ == "__main__":

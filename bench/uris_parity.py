@@ -5,9 +5,13 @@ what plant, daemon and learner do over Zenoh in lock-step, the config's sweeps p
 then the final weights act greedily for 400 samples on the same target motion (same plant
 seed), against the PD reference on that motion. Prints per-DOF figures, writes JSON and,
 with `--figures`, the paper's Fig. 7/8 (state→action maps) and Fig. 9 (six trials and their
-average of the 20-iteration average reward).
+average of the 20-iteration average reward). With `--every N` the greedy policy of the
+weights in use is also scored every N ticks of learning (400 samples on the same motion against
+PD), and each DOF's time to 90 % is the first checked tick from which every later check stays
+at or above 90 % of PD (as bench/fleet_learning.py defines it; None: not there at tick 400).
 
     .venv/bin/python bench/uris_parity.py --dof yaw --seeds 10 --out bench-out/parity
+    .venv/bin/python bench/uris_parity.py --dof x --seeds 30 --every 10 --out bench-out/x-t90.json
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import json
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,10 +31,59 @@ from plant_sim.uris.node import UrisPlant
 from plant_sim.uris.pd import evaluate as evaluate_pd
 from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+from sonqld.control import check_weights
 from sonqld.core import Layers, q_values
 
 TICKS = 400
 TARGET = 0.9
+
+
+def first_time_to_stay(ticks: list[int], ratios: list[float]) -> int | None:
+    """The first checked tick from which every ratio is ≥ TARGET; None if the last is not."""
+    reached: int | None = None
+    for tick, ratio in zip(ticks, ratios, strict=True):
+        if ratio < TARGET:
+            reached = None
+        elif reached is None:
+            reached = tick
+    return reached
+
+
+def time_summary(times: list[int | None]) -> dict[str, object]:
+    """Median and quartiles of the time to 90 % (ticks), a run that never stayed there counted
+    as beyond the run (TICKS + 1), so the order statistics stay honest."""
+    censored = [TICKS + 1 if t is None else t for t in times]
+    q = (
+        statistics.quantiles(censored, n=4, method="inclusive")
+        if len(censored) > 1
+        else censored * 3
+    )
+    return {
+        "median_ticks": statistics.median(censored),
+        "quartiles": [q[0], q[2]],
+        "never": sum(t is None for t in times),
+        "runs": len(times),
+    }
+
+
+def learn_checked(
+    cfg: AppConfig, uris: UrisConfig, seed: int, sweeps: int, every: int, pd: dict[str, float]
+) -> tuple[episode.LearningRun, list[int], dict[str, list[float]]]:
+    """`episode.learn`, scoring the greedy policy every `every` ticks on the way."""
+    at: list[int] = []
+    ratios: dict[str, list[float]] = {}
+
+    def check(tick: int, learners: list[episode.Learners]) -> None:
+        if (tick + 1) % every:
+            return
+        at.append(tick + 1)
+        layers = {d: check_weights(ln.weights(), ln.sonql.config) for d, ln in learners[0].items()}
+        greedy = episode.evaluate(cfg, UrisPlant(uris), seed, TICKS, layers)
+        for d in layers:
+            ratios.setdefault(d, []).append(greedy[d] / pd[d])
+
+    run = episode.learn_fleet([cfg], [UrisPlant(uris)], [seed], TICKS, sweeps, after_tick=check)
+    return run[0], at, ratios
 
 
 def trial_config(base: AppConfig, seed: int, overrides: dict[str, object]) -> AppConfig:
@@ -62,9 +116,13 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = trial_config(base, seed, overrides)
         t0 = time.perf_counter()
-        learnt = episode.learn(cfg, UrisPlant(uris), seed, TICKS, sweeps)
-        greedy = episode.evaluate(cfg, UrisPlant(uris), seed, TICKS, learnt.layers)
         pd = evaluate_pd(uris, seed, TICKS)
+        checks: dict[str, list[float]] = {}
+        if args.every:
+            learnt, at, checks = learn_checked(cfg, uris, seed, sweeps, args.every, pd)
+        else:
+            learnt = episode.learn(cfg, UrisPlant(uris), seed, TICKS, sweeps)
+        greedy = episode.evaluate(cfg, UrisPlant(uris), seed, TICKS, learnt.layers)
         trial = {
             "seed": seed,
             "seconds": time.perf_counter() - t0,
@@ -76,6 +134,14 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                     "db_size": learnt.db_size[d],
                     "online_mean_last100": episode.mean(learnt.rewards[d][-100:]),
                     "avg20": learnt.avg20[d],
+                    **(
+                        {
+                            "checked_ratios": checks[d],
+                            "time_to_90": first_time_to_stay(at, checks[d]),
+                        }
+                        if args.every
+                        else {}
+                    ),
                 }
                 for d in learnt_dofs
             },
@@ -86,11 +152,11 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         trials.append(trial)
         cells = "  ".join(
             f"{d}: greedy {r['greedy']:+.3f} pd {r['pd']:+.3f} {100 * r['ratio']:3.0f}% "
-            f"db {r['db_size']}"
+            f"db {r['db_size']}" + (f" t90 {r['time_to_90']}" if args.every else "")
             for d, r in trial["dofs"].items()  # type: ignore[attr-defined]
         )
         print(f"seed {seed:3d}  {cells}  ({trial['seconds']:.0f} s)", flush=True)
-    summary = {}
+    summary: dict[str, dict[str, Any]] = {}
     for d in learnt_dofs:
         ratios = [t["dofs"][d]["ratio"] for t in trials]  # type: ignore[index]
         summary[d] = {
@@ -99,16 +165,28 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             "seeds_at_90pct": sum(r >= TARGET for r in ratios),
             "seeds": len(ratios),
         }
+        if args.every:
+            summary[d]["time_to_90"] = time_summary(
+                [t["dofs"][d]["time_to_90"] for t in trials]  # type: ignore[index]
+            )
         s = summary[d]
         print(
             f"{d}: {s['seeds_at_90pct']}/{s['seeds']} seeds ≥ 90 % of PD, "
             f"median {100 * s['median_ratio']:.0f} %, mean {100 * s['mean_ratio']:.0f} %"
         )
+        if args.every:
+            ts = s["time_to_90"]
+            print(
+                f"{d}: time to 90 % of PD (checks every {args.every} ticks): median "
+                f"{ts['median_ticks']} ticks, quartiles {ts['quartiles']}, "
+                f"never {ts['never']}/{ts['runs']}"
+            )
     return {
         "dof": args.dof,
         "sweeps_per_sample": sweeps,
         "overrides": overrides,
         "ticks": TICKS,
+        "every": args.every,
         "summary": summary,
         "trials": trials,
     }
@@ -178,6 +256,9 @@ def main() -> None:
     ap.add_argument("--update", choices=["batch", "sequential"], help="override the update")
     ap.add_argument("--lr", type=float, help="override α")
     ap.add_argument("--averaging", type=float, help="override Polyak averaging")
+    ap.add_argument(
+        "--every", type=int, default=0, help="score the greedy policy every N ticks (time to 90 %%)"
+    )
     ap.add_argument("--figures", type=Path, help="write the PNGs into this directory")
     ap.add_argument("--tag", default="", help="suffix of the PNG names")
     ap.add_argument("--out", type=Path, required=True, help="JSON results file")
