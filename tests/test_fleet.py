@@ -12,6 +12,9 @@ from typing import Any
 from procs import SONQLD, WAIT_S, Rig, wait_for
 from test_integration import run_demo
 
+from plant_sim.uris.node import UrisPlant
+from sonqld import episode
+from sonqld.appconfig import AppConfig
 from sonqld.fleet import robot_seed
 
 DEMO = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
@@ -53,6 +56,10 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
         for r in robots.values():
             assert len(r["reward_curve"]["yaw"]["avg20"]) == 39
             assert {"greedy", "pd", "ratio"} <= set(r["evaluation"]["yaw"])
+    cfg = AppConfig.model_validate_json((tmp_path / "apart" / "config-uris2.json").read_text())
+    curve = apart["robots"]["uris2"]["reward_curve"]["yaw"]["avg20"]
+    alone = episode.learn(cfg, UrisPlant(), robot_seed(5, 1), len(curve) + 1, sweeps=1)
+    assert curve == alone.avg20["yaw"][: len(curve)]  # per robot: as if it were alone, bit for bit
     own = {name: r["samples_seen"]["yaw"] for name, r in apart["robots"].items()}
     assert all(10 <= n <= 40 for n in own.values()), own  # ≤ one sample a tick, its own
     seen = [r["samples_seen"]["yaw"] for r in pooled["robots"].values()]
