@@ -1,6 +1,7 @@
 """msgpack encode/decode with one failure mode: whatever arrives, decode raises DecodeError."""
 
 import re
+import threading
 from typing import Any, TypeVar
 
 import msgpack
@@ -26,10 +27,27 @@ _REASONS: dict[str, DecodeReason] = {
 _PRIORITY: tuple[DecodeReason, ...] = ("too_large", "array_size", "non_finite")
 
 
+_packers = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's Packer (``packb`` builds one per call; a Packer is not thread-safe)."""
+    packer: msgpack.Packer | None = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return packer
+
+
 def encode(msg: WireMessage) -> bytes:
-    """A msgpack map: ``schema``, ``schema_version``, then the message's fields."""
-    body = {"schema": msg.SCHEMA, "schema_version": msg.VERSION, **msg.model_dump()}
-    payload: bytes = msgpack.packb(body, use_bin_type=True)
+    """A msgpack map: ``schema``, ``schema_version``, then the message's fields.
+
+    The fields are ``model_dump()``'s, from the model's serializer directly (the same call
+    without its keyword handling), packed as ``msgpack.packb(..., use_bin_type=True)`` would:
+    the same bytes for about half the time, a control tick encodes several messages.
+    """
+    fields = msg.__pydantic_serializer__.to_python(msg)
+    body = {"schema": msg.SCHEMA, "schema_version": msg.VERSION, **fields}
+    payload: bytes = _packer().pack(body)
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ValueError(f"{msg.SCHEMA}: {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     return payload
@@ -50,7 +68,9 @@ def decode(key: str, payload: bytes | bytearray | memoryview, model: type[M]) ->
         raise DecodeError(key, "not_msgpack", str(exc) or type(exc).__name__) from None
     _check_envelope(key, obj, model)
     try:
-        return model.model_validate(obj, strict=True, extra="ignore")
+        # model_validate(obj, strict=True, extra="ignore") without its wrapper
+        msg: M = model.__pydantic_validator__.validate_python(obj, strict=True, extra="ignore")
+        return msg
     except ValidationError as exc:
         raise DecodeError(key, *_describe(model, exc)) from None
 

@@ -448,8 +448,11 @@ class Daemon:
         for dof, sample in samples.items():
             self._samples[dof].put(encode(sample))
 
-    def act(self, arrival: float) -> None:
-        """Phase 4: act and command, then the telemetry (off the critical path)."""
+    def act(self, arrival: float, telemetry_later: bool = False) -> None:
+        """Phase 4: act and command, then the telemetry (off the critical path): at once, or
+        with `telemetry_later` once the loop's current callback is done (the clocked tick:
+        its samples and the next tick's timer go first; ≈ 0.1-0.2 ms of building, encoding
+        and putting that then delay nothing of the tick)."""
         decision = self.ctl.act(time.monotonic() - arrival)
         self._send(decision)
         now = time.monotonic()
@@ -457,7 +460,10 @@ class Daemon:
         for published in self.published.values():
             self.metrics.weights_delay.append(now - published)
         self.published.clear()
-        self._publish_telemetry(decision)
+        if telemetry_later:
+            self.loop.call_soon(self._publish_telemetry, decision)
+        else:
+            self._publish_telemetry(decision)
 
     def stale(self, lateness: float) -> None:
         """No valid reading for `stale_after` sample times: stop the robot, say why."""
@@ -497,9 +503,10 @@ class ClockedDriver:
     callbacks are served meanwhile, then blocks on an event (the GIL released, so Zenoh's
     thread can decode) until the reading is there, at most `wait` past its expected arrival.
     A reading is decoded on Zenoh's thread into a latest-value slot (no hand-over per
-    reading); the tick senses the newest one, acts and commands, then publishes the samples
-    and the telemetry. A tick with no new reading does nothing; `stale_after` sample times
-    without one is stale. A reading outside any tick's wait gets a tick of its own at once.
+    reading); the tick senses the newest one, acts and commands, then publishes the samples;
+    the telemetry follows once the tick (and its next timer) is done. A tick with no new
+    reading does nothing; `stale_after` sample times without one is stale. A reading outside
+    any tick's wait gets a tick of its own at once.
     """
 
     def __init__(self, daemon: Daemon) -> None:
@@ -574,7 +581,7 @@ class ClockedDriver:
         samples = self.d.sense(reading, arrival, source)
         if samples is None:
             return
-        self.d.act(arrival)
+        self.d.act(arrival, telemetry_later=True)
         self.d.publish(samples)
 
     def close(self) -> None:

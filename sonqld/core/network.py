@@ -40,11 +40,24 @@ def network_inputs(
 
 
 def forward_numpy(layers: Layers, x: NDArray[np.float32]) -> NDArray[np.float32]:
-    """Q for inputs x (..., N, in) → (..., N). Batched layers need x with the same leading axis."""
+    """Q for inputs x (..., N, in) → (..., N). Batched layers need x with the same leading axis.
+
+    One network (2-D weights) takes the robot's path: the same matmul, add and tanh on the
+    same operands as the batched form, so the same float32 results, with the additions and
+    tanh in place (a tick's pass is a few µs of numpy calls, not of arithmetic).
+    """
+    last = len(layers) - 1
     h = x
+    if layers[0][0].ndim == 2:
+        for i, (w, b) in enumerate(layers):
+            h = np.matmul(h, w.T)
+            h += b
+            if i < last:
+                np.tanh(h, out=h)
+        return h[..., 0]
     for i, (w, b) in enumerate(layers):
         h = h @ np.swapaxes(w, -1, -2) + b[..., None, :]
-        if i < len(layers) - 1:
+        if i < last:
             h = np.tanh(h)
     return h[..., 0]
 

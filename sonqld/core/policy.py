@@ -32,7 +32,7 @@ def epsilon_greedy_one(
     """`epsilon_greedy` for one state's q (A,), and whether the choice was the random one: the
     same draws from `rng`, so the same choices and the same stream after, in scalar calls
     (≈ 7 µs against ≈ 40: the daemon's tick)."""
-    best = int(np.argmax(q))
+    best = int(q.argmax())  # the method: np.argmax's dispatch costs more than the search
     explore = rng.random() < epsilon
     random_choice = int(rng.integers(0, q.shape[-1]))
     return (random_choice, True) if explore else (best, False)
