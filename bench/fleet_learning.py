@@ -116,6 +116,37 @@ def summary(times: list[int | None], ticks: int) -> dict[str, Any]:
     }
 
 
+def figure(result: dict[str, Any], path: Path) -> None:
+    """Time to 90 % of PD against the fleet's size: medians and quartiles, per robot and
+    pooled."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = [int(n) for n in result["table"]]
+    dt = result["sample_time"]
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for key, label, shift in (
+        ("per_robot", "per robot (each robot's own network)", -0.04),
+        ("pooled", "pooled (one network for the fleet)", 0.04),
+    ):
+        rows = [result["table"][str(n)][key] for n in sizes]
+        med = [r["median_ticks"] * dt for r in rows]
+        low = [m - r["quartiles"][0] * dt for m, r in zip(med, rows, strict=True)]
+        high = [r["quartiles"][1] * dt - m for m, r in zip(med, rows, strict=True)]
+        xs = [n * (1 + shift) for n in sizes]
+        ax.errorbar(xs, med, yerr=[low, high], marker="o", capsize=3, label=label)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(sizes, [str(n) for n in sizes])
+    ax.set_xlabel("robots in the fleet")
+    ax.set_ylabel("simulated s until ≥ 90 % of PD")
+    ax.set_title(f"URIS {result['dof']}, {len(result['seeds'])} seeds: median and quartiles")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dof", default="yaw", choices=["yaw", "x"])
@@ -125,8 +156,15 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=400)
     parser.add_argument("--every", type=int, default=20, help="ticks between greedy checks")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True, help="the results JSON")
+    parser.add_argument("--figure", type=Path, help="also draw the figure here")
+    parser.add_argument(
+        "--replot", action="store_true", help="only draw --figure from an existing --out"
+    )
     args = parser.parse_args()
+    if args.replot:
+        figure(json.loads(args.out.read_text()), args.figure)
+        return
     config = str(args.config or CONFIG_DIR / f"uris-{args.dof}.toml")
     sizes = sorted(int(n) for n in args.robots.split(","))
     jobs = [(s, n, True) for s in args.seeds for n in sizes if n > 1]
@@ -181,6 +219,8 @@ def main() -> None:
             cells.append(f"{r['median_ticks']:>5} [{q[0]}, {q[1]}] {r['reached']}/{r['runs']}")
         print(f"{size:<2} " + "   ".join(cells))
     print(f"wall {result['wall_seconds']:.0f} s; ticks of {result['sample_time']} s")
+    if args.figure:
+        figure(result, args.figure)
 
 
 if __name__ == "__main__":
