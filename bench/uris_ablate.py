@@ -13,7 +13,8 @@ SONQLConfig alone, the daemon's left as the config says (`sonqld.episode.learn`'
 Learning as `sonqld.episode.learn` (lock-step, SWEEPS per sample, 400 ticks), then the greedy
 policy 400 samples on the same plant seed against the PD reference (default UrisConfig, so
 the PD and the task's reward are never changed). Prints `RESULT ...` with the seeds >= 90 %.
-DOF names the config, deploy/config/uris-DOF.toml (`yaw`, `x`, `both`, `yaw-paper`, ...).
+DOF names the config, deploy/config/uris-DOF.toml (`yaw`, `x`, `both`, `yaw-paper`, ...), or
+is a config file's path (ending in .toml).
 `--plant FILE` runs learning, the greedy policy and the PD reference on that UrisConfig
 instead (a sensitivity screen of the simulator: a different task, the same reward).
 """
@@ -24,6 +25,7 @@ import json
 import statistics
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -70,7 +72,7 @@ def main() -> None:
     top_overrides = json.loads(argv[5]) if len(argv) > 5 else {}
     core_overrides = json.loads(argv[6]) if len(argv) > 6 else {}
     seeds = [int(s) for s in seed_arg.split(",")] if "," in seed_arg else list(range(int(seed_arg)))
-    base = load(CONFIG_DIR / f"uris-{dof}.toml")
+    base = load(Path(dof) if dof.endswith(".toml") else CONFIG_DIR / f"uris-{dof}.toml")
     learnt_dofs = base.learnt(base.behaviour())
     ratios: dict[str, list[float]] = {d: [] for d in learnt_dofs}
     t0 = time.time()

@@ -119,6 +119,10 @@ class _Learnt:
     executed: float | None = None
     held: int = 0
     """Ticks the current random action has still to be held."""
+    exploring: bool = False
+    """Whether the last proposal was a random action."""
+    tick_proposed: int = -1
+    """The tick of the last proposal."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,9 @@ class Controller:
                 actions=sc.actions(),
                 scaled_actions=sc.scale_action(sc.actions()),
             )
+        self.exclusive_exploration = bool(getattr(behaviour, "exclusive_exploration", False))
+        """A behaviour may ask that at most one learnt DOF explores at a time: a random
+        action on one DOF would make the other's samples of that tick noise."""
         self.reading_topic = behaviour.reading_key.rsplit("/", 1)[-1]
         """The reading key's last chunk, the prefix of its rejection counters (`sensors`)."""
         self.tick = 0
@@ -331,21 +338,37 @@ class Controller:
         if slot is None:
             zero = self.cfg.dof(dof).controller == "zero"
             return 0.0 if zero else self.behaviour.reference(dof)
+        slot.tick_proposed = self.tick
         if slot.layers is None:  # nothing learnt yet: explore
+            slot.exploring = True
             return float(slot.actions[self.rng.integers(slot.actions.size)])
         if slot.held > 0 and slot.epsilon > 0.0 and slot.proposed is not None:
             slot.held -= 1
+            slot.exploring = True
             return slot.proposed
         assert slot.state is not None
         s = slot.config.scale_state(np.asarray(slot.state))
         q = q_values(slot.layers, s, slot.scaled_actions)
         if not np.isfinite(q).all():  # unreachable with checked weights: never act on it
             self.rejections[f"weights/{dof}:non_finite_q"] += 1
+            slot.exploring = False
             return self.behaviour.dofs[dof].safe_action
         start = run_start_probability(slot.epsilon, slot.hold)
         choice, random = epsilon_greedy_one(q, start, self.rng)
+        if random and self.exclusive_exploration and self._another_explores(dof):
+            choice, random = int(np.argmax(q)), False  # the same draws: the stream is unchanged
         slot.held = slot.hold - 1 if random else 0
+        slot.exploring = random
         return float(slot.actions[choice])
+
+    def _another_explores(self, dof: str) -> bool:
+        """Whether another learnt DOF acts randomly this tick: proposed so already, or in a
+        held run it will go on with (DOFs are proposed in order, once each per tick)."""
+        return any(
+            s.exploring if s.tick_proposed == self.tick else (s.held > 0 and s.epsilon > 0.0)
+            for d, s in self.learnt.items()
+            if d != dof
+        )
 
     def _mode(self, dof: str, slot: _Learnt, overrides: dict[str, str]) -> tuple[str, str]:
         if dof in overrides:

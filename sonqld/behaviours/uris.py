@@ -260,6 +260,12 @@ class TargetFollowingSettings(Strict):
     reward: RewardConfig = RewardConfig()
     wall: WallConfig = WallConfig()
     lost: LostConfig = LostConfig()
+    exploration: Literal["independent", "exclusive"] = Field(
+        "independent",
+        description="with both DOFs learnt: independent, each DOF draws its random actions on "
+        "its own (the paper's ε-greedy per DOF); exclusive, a DOF does not start a random run "
+        "while the other is in one, so neither DOF's random action is the other's noise",
+    )
 
     def dof(self, dof: Dof) -> DofSettings:
         listed = self.dofs.get(dof)
@@ -301,6 +307,11 @@ class TargetFollowing(Behaviour):
     @property
     def dofs(self) -> dict[str, DofSpec]:
         return self._specs
+
+    @property
+    def exclusive_exploration(self) -> bool:
+        """Read by the daemon's controller: at most one learnt DOF explores at a time."""
+        return self.settings.exploration == "exclusive"
 
     @property
     def reading_key(self) -> str:
