@@ -4,8 +4,8 @@
 publisher process that plays N daemons: per stream the spec and a real daemon's samples
 (recorded from in-process lock-step runs, replayed at one per 0.3 s in real time, the streams
 staggered over the period). For N = 1, 2, 4, … it measures, after a warm-up, whether the
-learner keeps up (it takes ≥ 98 % of the samples sent, and each stream's weights were
-trained on a sample at most two sample times old, p99) and its CPU share and memory (RSS)
+learner keeps up (it takes ≥ 98 % of the samples sent, and at the window's end each stream's
+weights were trained on a sample at most two sample times old) and its CPU share and memory (RSS)
 per stream. It stops after the first N that does not keep up.
 
 `daemons`: `sonqld demo --robots N --time-scale 1` (N daemons at SCHED_FIFO where allowed,
@@ -54,8 +54,10 @@ from sonqld.demo import free_port
 SAMPLE_TIME = 0.3
 TARGETS = {"lateness_p99_ms": 1.0, "lateness_max_ms": 7.5, "reading_to_command_p99_ms": 2.0}
 MAX_AGE_S = 2 * SAMPLE_TIME
-"""Keeping up: each stream's newest learnt sample at most this old, p99 (it has waited for
-up to a sample time, plus the learner's sweeps and the 0.1 s publish period)."""
+"""Keeping up: at the end of the window (its last tenth, median over streams and checks)
+each stream's newest learnt sample is at most this old (it has waited for up to a sample
+time, plus the sweeps and the 0.1 s publish period). A learner that falls behind ends far
+beyond it, its backlog growing; a stall of a loaded machine passes (it shows in the p99)."""
 SEQUENCES = 8
 """Distinct recorded sample sequences, shared out among the streams."""
 
@@ -187,14 +189,16 @@ def learner_step(
         with inbox.lock:
             db = [w.db_size for w in inbox.weights.values()]
     published = sum(sent) - sum(sent0)
+    final = statistics.median(lags[-max(1, len(lags) // 10) :]) if lags else float("inf")
     lags.sort()
     p99_lag = lags[int(0.99 * (len(lags) - 1))] if lags else float("inf")
     took = (received - received0) / published if published else 0.0
-    keeps_up = took >= 0.98 and p99_lag <= MAX_AGE_S
+    keeps_up = took >= 0.98 and final <= MAX_AGE_S
     return {
         "streams": n,
         "keeps_up": keeps_up,
         "samples_taken_share": took,
+        "newest_sample_age_final_s": final,
         "newest_sample_age_p99_s": p99_lag,
         "learner_cpu_share": cpu,
         "learner_rss_mb": rss / 2**20,
@@ -214,8 +218,9 @@ def run_learner(args: argparse.Namespace) -> dict[str, Any]:
         s = step
         print(
             f"{n:4d} streams: keeps up {s['keeps_up']!s:5}  took "
-            f"{100 * s['samples_taken_share']:5.1f} %  newest-sample age p99 "
-            f"{s['newest_sample_age_p99_s']:6.2f} s  CPU {100 * s['learner_cpu_share']:5.1f}"
+            f"{100 * s['samples_taken_share']:5.1f} %  newest-sample age at the end "
+            f"{s['newest_sample_age_final_s']:5.2f} s, p99 {s['newest_sample_age_p99_s']:5.2f} s"
+            f"  CPU {100 * s['learner_cpu_share']:5.1f}"
             f" %  RSS {s['learner_rss_mb']:6.1f} MB  {s['sweeps_per_s']:6.0f} sweeps/s  "
             f"db median {s['db_size_median']}",
             flush=True,
