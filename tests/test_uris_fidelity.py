@@ -4,7 +4,7 @@ what one action does to the next learnt state (plant_sim.uris.fidelity)."""
 from __future__ import annotations
 
 from plant_sim.uris.config import Dof, UrisConfig
-from plant_sim.uris.fidelity import one_sample_effect, settle
+from plant_sim.uris.fidelity import coupling, one_sample_effect, settle
 
 
 def test_yaw_loop_settles_within_a_sample_surge_does_not() -> None:
@@ -26,3 +26,11 @@ def test_one_action_barely_moves_the_next_x_state() -> None:
     assert x["hidden_velocity_span"] > 10 * x["action_span"]
     # yaw: one action step alone is about the noise; the range is twenty times it.
     assert yaw["action_span"] > 20 * yaw["finite_difference_noise_std"]
+
+
+def test_a_full_surge_step_leaves_yaw_its_torque() -> None:
+    cfg = UrisConfig()
+    alone = settle(Dof.YAW, 0.0, 0.5, cfg)["t90_s"]
+    both = coupling(cfg)  # +0.3 m/s and +0.5 rad/s at once
+    assert both["yaw_t90_s"] <= alone + 0.02  # yaw first in the allocation
+    assert both["yaw_rate_after_one_sample"] > 0.45

@@ -50,10 +50,21 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def allocate(force: float, torque: float, lever_arm: float) -> tuple[float, float]:
-    """Surge force and yaw torque → (left, right) thrust; the right one pushing turns left."""
-    half_diff = torque / (2.0 * lever_arm)
-    return force / 2.0 - half_diff, force / 2.0 + half_diff
+def allocate(
+    force: float, torque: float, lever_arm: float, max_thrust: float = math.inf
+) -> tuple[float, float]:
+    """Surge force and yaw torque → (left, right) thrust; the right one pushing turns left.
+
+    Within `max_thrust` per thruster, yaw first: the differential thrust the torque needs is
+    clipped to the thrusters' authority, and the surge force gets what is left on each. Clipping
+    each thruster on its own instead lets a saturated surge demand (any surge step over
+    ≈ 0.07 m/s with the default PI) take all of both thrusters, leaving yaw no torque for as
+    long as the surge takes (≈ 1.5 s): the two velocity-controlled DOFs would not be
+    independent (docs/results-uris.md, "Fidelity").
+    """
+    half_diff = _clamp(torque / (2.0 * lever_arm), max_thrust)
+    common = _clamp(force / 2.0, max_thrust - abs(half_diff))
+    return common - half_diff, common + half_diff
 
 
 def step(
@@ -78,7 +89,10 @@ def step(
         integral_surge = _clamp(integral_surge + ctl.ki_surge * err_u * dt, force_max)
         integral_yaw = _clamp(integral_yaw + ctl.ki_yaw * err_r * dt, torque_max)
         left, right = allocate(
-            ctl.kp_surge * err_u + integral_surge, ctl.kp_yaw * err_r + integral_yaw, thr.lever_arm
+            ctl.kp_surge * err_u + integral_surge,
+            ctl.kp_yaw * err_r + integral_yaw,
+            thr.lever_arm,
+            thr.max_thrust,
         )
         cmd_left, cmd_right = _clamp(left, thr.max_thrust), _clamp(right, thr.max_thrust)
 

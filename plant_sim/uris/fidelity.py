@@ -49,6 +49,21 @@ def settle(dof: Dof, start: float, target: float, cfg: UrisConfig, horizon: floa
     return {"from": start, "to": target, "t90_s": t90, "done_after_one_sample": at_sample}
 
 
+def coupling(cfg: UrisConfig, surge: float | None = None, yaw: float | None = None) -> dict:
+    """A yaw step with a simultaneous surge step (full range by default), from rest: whether
+    the surge takes the yaw's thrust (time to 90 % of the yaw step, yaw rate after a sample)."""
+    surge = cfg.setpoint_limit(Dof.X) if surge is None else surge
+    yaw = cfg.setpoint_limit(Dof.YAW) if yaw is None else yaw
+    s, t90, after = VehicleState(), math.inf, math.nan
+    for i in range(1, round(5.0 / cfg.substep) + 1):
+        s = step(s, (surge, yaw), cfg, cfg.substep)
+        if i == cfg.substeps:
+            after = s.yaw_rate
+        if s.yaw_rate >= 0.9 * yaw and math.isinf(t90):
+            t90 = i * cfg.substep
+    return {"surge": surge, "yaw": yaw, "yaw_t90_s": t90, "yaw_rate_after_one_sample": after}
+
+
 def _steady(dof: Dof, value: float, cfg: UrisConfig, seconds: float = 20.0) -> VehicleState:
     """The vehicle after holding set-point `value` on `dof` for `seconds` (open water)."""
     s = VehicleState()
@@ -156,6 +171,7 @@ def report(cfg: UrisConfig) -> dict[str, Any]:
         "top_yaw_rate": terminal_yaw_rate(cfg),
         "steps": {d.value: [settle(d, a, b, cfg) for a, b in steps[d]] for d in Dof},
         "one_sample": {d.value: one_sample_effect(d, cfg) for d in Dof},
+        "coupling": coupling(cfg),
         "target": {
             "speed": cfg.target.speed,
             "speed_over_surge_limit": cfg.target.speed / lim[Dof.X],
@@ -188,6 +204,11 @@ def main(argv: list[str] | None = None) -> None:
                 f"({s['t90_s'] / r['sample_time']:.1f} samples), "
                 f"{100 * s['done_after_one_sample']:.0f} % done after one sample"
             )
+    cp = r["coupling"]
+    print(
+        f"yaw step {cp['yaw']} rad/s with a surge step {cp['surge']} m/s at once: yaw 90 % in "
+        f"{cp['yaw_t90_s']:.2f} s, {cp['yaw_rate_after_one_sample']:.3f} rad/s after one sample"
+    )
     for dof, e in r["one_sample"].items():
         print(
             f"{dof:>3} next velocity state (scale {e['velocity_state_scale']}): all actions "

@@ -218,6 +218,13 @@ class DofSettings(Strict):
         "the learnt policy, drives the surge while it is lost",
     )
 
+    joint_reward: bool = Field(
+        False,
+        description="learn the lower of this DOF's reward and the other DOF's (with both "
+        "learnt: a DOF whose actions lose the other's target is told so); off, its own "
+        "(the paper)",
+    )
+
     def limit(self, dof: Dof) -> float:
         if self.setpoint_limit is not None:
             return self.setpoint_limit
@@ -245,6 +252,14 @@ class LostConfig(Strict):
     """
 
     enabled: bool = True
+    off_centre: float | None = Field(
+        None,
+        gt=0,
+        le=1,
+        description="also stop surging while the target's yaw image position is at or beyond "
+        "this (approaching a target off to the side pushes it out of the image); None: only "
+        "while it is lost",
+    )
     search: bool = Field(
         False,
         description="while the target is lost, turn at the full yaw rate towards the side it "
@@ -351,12 +366,15 @@ class TargetFollowing(Behaviour):
             velocity=(reading.dofs[Dof.X.value].velocity, reading.dofs[Dof.YAW.value].velocity),
         )
         out: dict[str, Sensed] = {}
+        rewards = {d: reward(det.position[d.axis], det.visible, self.settings.reward) for d in Dof}
         for name in dofs:
             dof = Dof(name)
             ego = reading.vehicle_velocity.get(dof.value)
+            own = rewards[dof]
+            joint = self.settings.dof(dof).joint_reward
             out[name] = Sensed(
                 state=state(det, dof, self.settings.state, ego),
-                reward=reward(det.position[dof.axis], det.visible, self.settings.reward),
+                reward=min(rewards.values()) if joint else own,
                 executed=reading.applied_setpoints.get(dof.value),
                 learn=self.settings.dof(dof).learn_lost or (self._seen and det.visible),
             )
@@ -391,8 +409,14 @@ class TargetFollowing(Behaviour):
         was last seen on; why, per DOF it overrode."""
         assert self.detection is not None
         lost, det = self.settings.lost, self.detection
-        if not lost.enabled or det.visible:
+        if not lost.enabled:
             return {}
+        if det.visible:
+            edge = lost.off_centre
+            if edge is None or abs(det.position[Dof.YAW.axis]) < edge or setpoints[Dof.X] == 0:
+                return {}
+            setpoints[Dof.X] = 0.0
+            return {Dof.X: "target off to the side: stopped surging until yaw centres it"}
         why: dict[str, str] = {}
         if setpoints[Dof.X] != 0.0:
             setpoints[Dof.X] = 0.0
