@@ -6,7 +6,7 @@ publisher process that plays N daemons: per stream the spec and a real daemon's 
 staggered over the period). For N = 1, 2, 4, … it measures, after a warm-up, whether the
 learner keeps up (it takes ≥ 98 % of the samples sent, and at the window's end each stream's
 weights were trained on a sample at most two sample times old) and its CPU share and memory (RSS)
-per stream. It stops after the first N that does not keep up.
+per stream. After the first N that does not keep up it tries once halfway back, then stops.
 
 `daemons`: `sonqld demo --robots N --time-scale 1` (N daemons at SCHED_FIFO where allowed,
 one learner, one plant process) for N = 1, 2, 4, …: per robot tick lateness and
@@ -210,12 +210,11 @@ def learner_step(
 
 def run_learner(args: argparse.Namespace) -> dict[str, Any]:
     sequences = recorded(400)
-    steps = []
-    n = 1
-    while n <= args.max:
-        step = learner_step(n, sequences, args.warm, args.window, args.out.parent)
-        steps.append(step)
-        s = step
+    steps: list[dict[str, Any]] = []
+
+    def step(n: int) -> bool:
+        s = learner_step(n, sequences, args.warm, args.window, args.out.parent)
+        steps.append(s)
         print(
             f"{n:4d} streams: keeps up {s['keeps_up']!s:5}  took "
             f"{100 * s['samples_taken_share']:5.1f} %  newest-sample age at the end "
@@ -225,9 +224,13 @@ def run_learner(args: argparse.Namespace) -> dict[str, Any]:
             f"db median {s['db_size_median']}",
             flush=True,
         )
-        if not step["keeps_up"]:
-            break
-        n *= 2
+        return bool(s["keeps_up"])
+
+    good, n = 0, 1
+    while n <= args.max and step(n):
+        good, n = n, 2 * n
+    if good and n <= args.max and n - good > 1:
+        step((good + n) // 2)
     return {"part": "learner", "sample_time": SAMPLE_TIME, "steps": steps}
 
 

@@ -336,9 +336,11 @@ class Learner:
         return due_in
 
     def _take_in(self) -> None:
+        """The samples queued so far (not those that come meanwhile: an overloaded learner
+        still gets back to its stats, admin queries and watchdog between batches)."""
         lock_step = self.cfg.learner.sweeps_per_sample
         self._take_specs()
-        while self.inbox:
+        for _ in range(len(self.inbox)):
             key, source, sample = self.inbox.popleft()
             s = self.streams.get(key)
             if s is None:
