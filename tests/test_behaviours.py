@@ -149,15 +149,15 @@ def test_the_learner_builds_each_stream_from_its_spec_and_restarts_one_whose_spe
     learner.spec_inbox.append((key, config))
     learner._take_in()
     stream = learner.streams[key]
-    assert stream.learner.sonql.config == config and stream.learner.received == 1
+    assert stream.learning.learner.sonql.config == config and stream.learning.learner.received == 1
     learner.spec_inbox.append((key, config))  # the same spec again (history): nothing changes
     learner.spec_inbox.append((key, config.model_copy(update={"epsilon": 0.0})))  # the daemon's
     learner._take_in()
     assert learner.streams[key] is stream and not learner.rejections.counts
     learner.spec_inbox.append((key, config.model_copy(update={"hidden": (4,)})))
     learner._take_in()
-    assert learner.streams[key].learner.sonql.config.hidden == (4,)
-    assert learner.streams[key].learner.received == 0
+    assert learner.streams[key].learning.learner.sonql.config.hidden == (4,)
+    assert learner.streams[key].learning.learner.received == 0
     assert learner.rejections.counts[f"{key}:spec_changed"] == 1
 
 
