@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -35,9 +34,9 @@ from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.control import check_weights
 from sonqld.fleet import robot_config, robot_names, robot_seed
+from sonqld_bench.reaching import first_time_to_stay, time_summary
 
 EVAL_SAMPLES = 400
-TARGET = 0.9
 
 
 def seeds_arg(text: str) -> list[int]:
@@ -47,16 +46,6 @@ def seeds_arg(text: str) -> list[int]:
         return list(range(first, last + 1))
     return [int(s) for s in text.split(",")]
 
-
-def first_time_to_stay(ticks: list[int], ratios: list[float]) -> int | None:
-    """The first checked tick from which every ratio is ≥ TARGET; None if the last is not."""
-    reached: int | None = None
-    for tick, ratio in zip(ticks, ratios, strict=True):
-        if ratio < TARGET:
-            reached = None
-        elif reached is None:
-            reached = tick
-    return reached
 
 
 def trial(
@@ -98,22 +87,6 @@ def trial(
         "wall_seconds": time.perf_counter() - start,
     }
 
-
-def summary(times: list[int | None], ticks: int) -> dict[str, Any]:
-    """Median and quartiles of the time to 90 %, a run that never stayed there counted as
-    beyond the run (so the median is honest while fewer than half are censored)."""
-    censored = [ticks + 1 if t is None else t for t in times]
-    q = (
-        statistics.quantiles(censored, n=4, method="inclusive")
-        if len(censored) > 1
-        else censored * 3
-    )
-    return {
-        "median_ticks": statistics.median(censored),
-        "quartiles": [q[0], q[2]],
-        "reached": sum(t is not None for t in times),
-        "runs": len(times),
-    }
 
 
 def figure(result: dict[str, Any], path: Path) -> None:
@@ -192,9 +165,9 @@ def main() -> None:
             else [t["time_to_90"]["0"] for t in trials if t["pooled"] and t["robots"] == n]
         )
         table[str(n)] = {
-            "per_robot": summary(own, args.ticks),
-            "per_robot_all_reached": summary(every, args.ticks),
-            "pooled": summary(pooled, args.ticks),
+            "per_robot": time_summary(own, args.ticks),
+            "per_robot_all_reached": time_summary(every, args.ticks),
+            "pooled": time_summary(pooled, args.ticks),
         }
     result = {
         "dof": args.dof,

@@ -33,37 +33,11 @@ from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.control import check_weights
 from sonqld.core import Layers, q_values
+from sonqld_bench.reaching import TARGET, first_time_to_stay, time_summary
 
 TICKS = 400
-TARGET = 0.9
 
 
-def first_time_to_stay(ticks: list[int], ratios: list[float]) -> int | None:
-    """The first checked tick from which every ratio is ≥ TARGET; None if the last is not."""
-    reached: int | None = None
-    for tick, ratio in zip(ticks, ratios, strict=True):
-        if ratio < TARGET:
-            reached = None
-        elif reached is None:
-            reached = tick
-    return reached
-
-
-def time_summary(times: list[int | None]) -> dict[str, object]:
-    """Median and quartiles of the time to 90 % (ticks), a run that never stayed there counted
-    as beyond the run (TICKS + 1), so the order statistics stay honest."""
-    censored = [TICKS + 1 if t is None else t for t in times]
-    q = (
-        statistics.quantiles(censored, n=4, method="inclusive")
-        if len(censored) > 1
-        else censored * 3
-    )
-    return {
-        "median_ticks": statistics.median(censored),
-        "quartiles": [q[0], q[2]],
-        "never": sum(t is None for t in times),
-        "runs": len(times),
-    }
 
 
 def learn_checked(
@@ -167,7 +141,8 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         }
         if args.every:
             summary[d]["time_to_90"] = time_summary(
-                [t["dofs"][d]["time_to_90"] for t in trials]  # type: ignore[index]
+                [t["dofs"][d]["time_to_90"] for t in trials],  # type: ignore[index]
+                TICKS,
             )
         s = summary[d]
         print(
