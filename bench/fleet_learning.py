@@ -47,7 +47,6 @@ def seeds_arg(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
-
 def trial(
     config: str, dof: str, seed: int, n: int, pooled: bool, ticks: int, every: int
 ) -> dict[str, Any]:
@@ -86,7 +85,6 @@ def trial(
         "db_size": runs[0].db_size[dof],
         "wall_seconds": time.perf_counter() - start,
     }
-
 
 
 def figure(result: dict[str, Any], path: Path) -> None:

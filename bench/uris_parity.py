@@ -38,8 +38,6 @@ from sonqld_bench.reaching import TARGET, first_time_to_stay, time_summary
 TICKS = 400
 
 
-
-
 def learn_checked(
     cfg: AppConfig, uris: UrisConfig, seed: int, sweeps: int, every: int, pd: dict[str, float]
 ) -> tuple[episode.LearningRun, list[int], dict[str, list[float]]]:
