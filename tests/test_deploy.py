@@ -125,7 +125,7 @@ def test_plant_exec_start_parses(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(plant_sim.cli, "_run_uris", fake_run)
     assert plant_sim.cli.main(argv[1:]) == 0
-    assert seen[0].plant == "uris" and seen[0].robot == "uris1"
+    assert seen[0].plant == "uris" and seen[0].robot == ["uris1"]
 
 
 def test_sysusers_declares_the_units_user(tmp_path: Path) -> None:

@@ -72,21 +72,28 @@ def test_a_standby_learner_takes_over_the_stream_of_one_that_dies(
     tmp_path: Path, stack: ExitStack
 ) -> None:
     """Two learners on the same streams (each its own checkpoints): both learn every sample,
-    the daemon follows one. Whichever dies, the daemon follows the other at once, its
-    weights' versions counting afresh, and learning goes on with no process restarted."""
+    the daemon follows one. Kill one, start it again, kill the other: whichever the daemon
+    followed, it follows another at once, its weights' versions counting afresh, and
+    learning goes on with no other process restarted."""
     rig = Rig(stack, tmp_path)
     first = rig.start("learner")
     data = rig.cfg.model_dump(mode="json")
     data["learner"]["checkpoint_dir"] = str(tmp_path / "standby")
     standby = tmp_path / "standby.json"
     standby.write_text(json.dumps(data))
-    log = stack.enter_context((tmp_path / "standby.log").open("wb"))
-    second = subprocess.Popen(
-        [*SONQLD, "learn", "--config", str(standby)], stdout=log, stderr=subprocess.STDOUT
-    )
-    stack.callback(second.kill)
-    up = "learner up on"  # its token is on the key the first one holds: its log says
-    wait_for(lambda: up in (tmp_path / "standby.log").read_text(), "the standby learner up")
+
+    def start_learner(config: Path, name: str) -> subprocess.Popen[bytes]:
+        """A learner whose token is on the key another one holds: its log says it is up."""
+        log = stack.enter_context((tmp_path / f"{name}.log").open("wb"))
+        proc = subprocess.Popen(
+            [*SONQLD, "learn", "--config", str(config)], stdout=log, stderr=subprocess.STDOUT
+        )
+        stack.callback(proc.kill)
+        log_file = tmp_path / f"{name}.log"
+        wait_for(lambda: "learner up on" in log_file.read_text(), f"learner {name} up")
+        return proc
+
+    second = start_learner(standby, "standby")
     rig.start("daemon")
     rig.start("plant")
 
@@ -94,19 +101,27 @@ def test_a_standby_learner_takes_over_the_stream_of_one_that_dies(
         t = rig.seen.last("telemetry")
         return t.weights_version if t is not None and t.mode == "learning" else 0
 
+    def weights_still_coming() -> None:
+        old = acting()
+        wait_for(lambda: acting() not in (0, old), "other weights")
+        new = acting()
+        wait_for(lambda: acting() > new, "newer weights")
+
     wait_for(lambda: acting() > 5, "the daemon acting on learnt weights")
     for learner in (first, second):
-        ticks = rig.seen.last("telemetry").tick
         learner.kill()  # SIGKILL: no goodbye but the token's end
         learner.wait(WAIT_S)
-        wait_for(lambda t=ticks: rig.seen.last("telemetry").tick > t + 100, "100 ticks on")
-        if learner is first:
-            assert rig.seen.last("telemetry").learner_alive  # the standby's token is there
-            version = acting()
-            wait_for(lambda v=version: acting() > v, "weights still coming")
+        if learner is first:  # the one killed first comes back as the last one
+            third = start_learner(rig.config_file, "again")
+        assert rig.seen.last("telemetry").learner_alive  # another's token is there
+        weights_still_coming()
+    # The first weights, and the one or two switches to another learner.
+    assert rig.log("daemon").count("following a new learner") >= 2
+    assert not any("foreign_source" in k for k in rig.seen.last("telemetry").rejections)
+    ticks = rig.seen.last("telemetry").tick
+    third.kill()
+    third.wait(WAIT_S)
+    wait_for(lambda: rig.seen.last("telemetry").tick > ticks + 100, "100 ticks on")
     t = rig.seen.last("telemetry")
-    # The first weights, then the standby's when the kill was of the learner it followed.
-    assert rig.log("daemon").count("following a new learner") == 2
-    assert not any("foreign_source" in k for k in t.rejections)  # a standby is no stranger
-    assert not t.learner_alive and t.mode == "learning"  # both gone: the last weights act
+    assert not t.learner_alive and t.mode == "learning"  # all gone: the last weights act
     assert rig.procs["daemon"].poll() is None and rig.procs["plant"].poll() is None
