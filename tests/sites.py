@@ -18,7 +18,6 @@ import json
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 from contextlib import ExitStack
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from procs import PLANT, ROBOT, SONQLD, STREAM, WAIT_S, wait_for
 
 from schemas import (
     AdminReply,
@@ -34,7 +34,6 @@ from schemas import (
     LearningSample,
     PlantTopic,
     SensorReading,
-    StreamId,
     StreamTopic,
     Telemetry,
     VelocityCommand,
@@ -52,20 +51,8 @@ ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 MAKE_CERTS = ROOT / "deploy" / "certs" / "make-certs.sh"
 IDENTITIES = ["router", "daemon", "learner", "plant", "operator"]
-SONQLD = [sys.executable, "-m", "sonqld.cli"]
-ROBOT = "uris1"
-STREAM = StreamId(ROBOT, "target_following", "yaw")
-WAIT_S = 30.0
 SITE_OF = {"plant": "a", "daemon": "a", "learner": "b"}
 """The robot's site (plant, daemon) and the GPU machine's (learner)."""
-
-
-def wait_for(condition: Any, what: str, timeout: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def make_pki(directory: Path, names: list[str] = IDENTITIES) -> Path:
@@ -219,17 +206,7 @@ class Sites:
                 if self.direct
                 else ["--zenoh-config", str(self.client_file("plant"))]
             )
-            argv = [
-                sys.executable,
-                "-m",
-                "plant_sim.cli",
-                "uris",
-                "--robot",
-                ROBOT,
-                *network,
-                "--time-scale",
-                str(self.time_scale),
-            ]
+            argv = [*PLANT, *network, "--time-scale", str(self.time_scale)]
         else:
             verb = {"learner": "learn", "daemon": "run"}[role]
             argv = [*SONQLD, verb, "--config", str(self.config_file(role))]
