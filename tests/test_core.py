@@ -385,7 +385,7 @@ def test_an_unwritable_cache_builds_the_step_for_this_process_only(
 
 def test_compiled_step_refuses_arrays_it_would_misread() -> None:
     agent = filled(config(), compiled=True)
-    a = agent._database_arrays(agent.db.used)
+    a = agent._database_arrays()
     c = agent.config
     args = [a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"]]
     for i, bad in ((2, a["reward"].astype(np.float64)), (0, a["inputs"][:, :, :-1].copy())):

@@ -46,6 +46,8 @@ class SampleDatabase:
         """Length of the prefix that holds every valid sample (training reads [:, :used])."""
         self.changes = 0
         """Incremented by every insert (lets callers cache views of the stored samples)."""
+        self.slots = np.zeros(n_dbs, np.int64)
+        """The slot each database's last insert wrote (lets those caches update in place)."""
 
     @property
     def capacity(self) -> int:
@@ -73,7 +75,9 @@ class SampleDatabase:
         key = np.concatenate(
             [state, action[:, None], scaled_reward[:, None]], axis=1, dtype=np.float32
         )
-        diff = self.key[:, : self.used] - key[:, None, :]
+        # the new key repeated along each row: a broadcast over a last axis of 4 costs 6x more
+        stored = self.key[:, : self.used].reshape(self.n_dbs, -1)
+        diff = (stored - np.tile(key, (1, self.used))).reshape(self.n_dbs, self.used, key.shape[1])
         d2 = np.einsum("tnk,tnk->tn", diff, diff)
         evict = self.valid[:, : self.used] & (d2 < self.density**2)
         self.valid[:, : self.used] &= ~evict
@@ -89,6 +93,7 @@ class SampleDatabase:
         self.key[rows, slot] = key
         self.valid[rows, slot] = True
         self.used = max(self.used, int(slot.max()) + 1)
+        self.slots = slot
         self.changes += 1
         return evict.sum(axis=1)
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numba import njit
 from numpy.typing import NDArray
 
 from sonqld.core import native
@@ -76,6 +77,7 @@ class SONQL:
         self.compiled = can_compile if compiled is None else compiled
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
+        """`_database_key()` when `_arrays` were last current."""
         self.iterations = 0
         self.updates = np.zeros(n_nets, np.int64)
         """Per learner: samples back-propagated so far (the paper's "NN updates")."""
@@ -108,8 +110,8 @@ class SONQL:
         done = np.asarray(terminal, bool)
         evicted = np.zeros(self.n_nets, np.int64)
         if c.mirror:
-            evicted += self.db.insert(-s, -a, stored_reward, key_reward, -s_next, done, seq, k)
-        return evicted + self.db.insert(s, a, stored_reward, key_reward, s_next, done, seq, k)
+            evicted += self._insert(-s, -a, stored_reward, key_reward, -s_next, done, seq, k)
+        return evicted + self._insert(s, a, stored_reward, key_reward, s_next, done, seq, k)
 
     def learn(self) -> NDArray[np.float64]:
         """One learning iteration over every stored sample; returns the mean squared TD error."""
@@ -148,42 +150,64 @@ class SONQL:
         """The weights as the last update left them."""
         return unaugment(self.weights)
 
-    def _database_arrays(self, n: int) -> dict[str, NDArray[Any]]:
-        """The stored samples as network inputs [s, a, 1] and target inputs [s', 1] (numpy).
-
-        Cached until the database changes (an insert, a grow, or a new database object): a
-        sweep between two samples reuses them. Code that writes the arrays in place without
-        `insert` must bump `db.changes`.
-        """
+    def _database_key(self) -> tuple[int, ...]:
         db = self.db
-        key = (id(db), id(db.state), db.changes, n)
-        if self._arrays_key == key:
-            return self._arrays
-        t = self.n_nets
-        ones = np.ones((t, n, 1), np.float32)
-        self._arrays = {
-            "inputs": np.concatenate([db.state[:, :n], db.action[:, :n, None], ones], axis=2),
-            "next_inputs": np.concatenate([db.next_state[:, :n], ones], axis=2),
-            "reward": np.ascontiguousarray(db.reward[:, :n]),
-            "discount": np.where(
-                db.terminal[:, :n], 0.0, self.config.gamma ** db.steps[:, :n]
-            ).astype(np.float32),
-            "valid": np.ascontiguousarray(db.valid[:, :n]),
-        }
-        self._arrays_key = key
+        arrays = (db.state, db.action, db.reward, db.next_state, db.terminal, db.steps, db.valid)
+        return (id(db), db.changes, *map(id, arrays))
+
+    def _database_arrays(self) -> dict[str, NDArray[Any]]:
+        """The stored samples as the updates read them, each (T, capacity, ...): network inputs
+        [s, a, 1], target inputs [s', 1], reward, discount (γ^steps, 0 where terminal) and
+        validity; the samples are the prefix [:, :db.used], nothing valid lies beyond it.
+
+        Built when the database is new, grown or replaced; `observe` then writes each new
+        sample's slot (rebuilding them every iteration cost a third of the compiled step).
+        Code that writes the database's arrays in place without `insert` must bump
+        `db.changes`.
+        """
+        if self._arrays_key != self._database_key():
+            db, t, capacity = self.db, self.n_nets, self.db.capacity
+            ones = np.ones((t, capacity, 1), np.float32)
+            self._arrays = {
+                "inputs": np.concatenate([db.state, db.action[:, :, None], ones], axis=2),
+                "next_inputs": np.concatenate([db.next_state, ones], axis=2),
+                "reward": db.reward,
+                "discount": self._discount(db.terminal, db.steps),
+                "valid": db.valid,
+            }
+            self._arrays_key = self._database_key()
         return self._arrays
 
+    def _discount(
+        self, terminal: NDArray[np.bool_], steps: NDArray[np.int64]
+    ) -> NDArray[np.float32]:
+        return np.where(terminal, 0.0, self.config.gamma**steps).astype(np.float32)
+
+    def _insert(self, *sample: Any) -> NDArray[np.int64]:
+        """`db.insert`, writing the new samples into `_database_arrays` where they are current."""
+        current = self._arrays_key == self._database_key()
+        evicted = self.db.insert(*sample)
+        if current and self._arrays["valid"] is self.db.valid:  # not grown
+            db, a, width = self.db, self._arrays, self.db.state_dim
+            at = (np.arange(self.n_nets), db.slots)
+            a["inputs"][*at, :width] = db.state[at]
+            a["inputs"][*at, width] = db.action[at]
+            a["next_inputs"][*at, :width] = db.next_state[at]
+            a["discount"][at] = self._discount(db.terminal[at], db.steps[at])
+            self._arrays_key = self._database_key()
+        return evicted
+
     def _database_tensors(self, n: int) -> dict[str, torch.Tensor]:
-        """`_database_arrays` as tensors on the learner's device."""
+        """The prefix [:, :n] of `_database_arrays` as tensors on the learner's device."""
         return {
-            name: torch.as_tensor(a, device=self.device)
-            for name, a in self._database_arrays(n).items()
+            name: torch.as_tensor(np.ascontiguousarray(a[:, :n]), device=self.device)
+            for name, a in self._database_arrays().items()
         }
 
     def _batch_update(self, n: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
         """One batch step, compiled or in torch; returns the TD errors (T, n) and validity."""
         if self.compiled:
-            a = self._database_arrays(n)
+            a = self._database_arrays()
             c = self.config
             td = native.batch_step(
                 self.weights,
@@ -197,7 +221,7 @@ class SONQL:
                 c.learning_rate,
                 c.error_bound,
             )
-            return td, a["valid"]
+            return td[:, :n], a["valid"][:, :n]
         batch = self._database_tensors(n)
         td_t = self._step(
             batch["inputs"],
@@ -216,8 +240,8 @@ class SONQL:
         """
         if self.device.type != "cpu":
             raise ValueError("the sequential update runs on the CPU; use update='batch' on a GPU")
-        a = self._database_arrays(n)
-        valid = a["valid"]
+        a = self._database_arrays()
+        valid = a["valid"][:, :n]
         keys = self.rng.random((self.n_nets, n)) + ~valid  # invalid slots sort last
         td = np.zeros((self.n_nets, n), np.float32)
         sequential_sweep(
@@ -273,6 +297,27 @@ class SONQL:
         beta = self.config.averaging
         if beta == 0.0:
             return
-        with torch.no_grad():
-            for average, w in zip(self.average, self.weights, strict=True):
-                average.lerp_(w, 1.0 - beta)
+        if self.device.type != "cpu":
+            with torch.no_grad():
+                for average, w in zip(self.average, self.weights, strict=True):
+                    average.lerp_(w, 1.0 - beta)
+            return
+        _lerp(
+            tuple(a.numpy().reshape(-1) for a in self.average),
+            tuple(w.numpy().reshape(-1) for w in self.weights),
+            np.float32(1.0 - beta),
+        )
+
+
+@njit(cache=True, fastmath={"contract"})
+def _lerp(averages, weights, weight):  # type: ignore[no-untyped-def]
+    """torch's `average.lerp_(w, weight)` on the CPU, bit for bit (one rounding of the product
+    and the sum, a fused multiply-add where the CPU has one), without its per-call cost."""
+    small = abs(weight) < 0.5
+    for k in range(len(averages)):
+        average, w = averages[k], weights[k]
+        for i in range(average.size):
+            if small:
+                average[i] = average[i] + weight * (w[i] - average[i])
+            else:
+                average[i] = w[i] + (weight - np.float32(1.0)) * (w[i] - average[i])
