@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -120,15 +121,37 @@ def filled(
     return agent
 
 
+@pytest.fixture
+def no_gcc(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Iterator[None]:
+    """No C compiler (and no library built earlier to find): the fused step runs in numba."""
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    native.load.cache_clear()
+    yield
+    native.load.cache_clear()
+
+
+KERNELS = ["c", "numba", "torch"]
+
+
+def with_kernel(kernel: str, request: pytest.FixtureRequest) -> bool:
+    """SONQL's `compiled` for `kernel`, with gcc hidden for numba's."""
+    if kernel == "numba":
+        request.getfixturevalue("no_gcc")
+    return kernel != "torch"
+
+
 @pytest.mark.parametrize("td_clip", [None, 1.0], ids=["squared", "huber"])
-@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("hidden", [(6,), (15, 15)])
 def test_batch_update_is_one_gradient_step_on_the_summed_td_error(
-    hidden: tuple[int, ...], compiled: bool, td_clip: float | None
+    hidden: tuple[int, ...], kernel: str, td_clip: float | None, request: pytest.FixtureRequest
 ) -> None:
     """Against autograd: ½ Σ (Q − y)², or with `td_clip` κ the Huber loss of threshold κ."""
     cfg = config(hidden=hidden, density=1e-6, learning_rate=1e-3, td_clip=td_clip)
-    agent = filled(cfg, compiled=compiled)
+    agent = filled(cfg, compiled=with_kernel(kernel, request))
+    assert agent.native == (kernel == "c")
     params = [t.requires_grad_() for layer in to_torch(agent.online_layers()) for t in layer]
     layers = list(zip(params[::2], params[1::2], strict=True))
     db, n = agent.db, agent.db.used
@@ -165,14 +188,17 @@ def test_batch_update_is_one_gradient_step_on_the_summed_td_error(
 
 
 @pytest.mark.parametrize("td_clip", [None, 1.0], ids=["squared", "huber"])
-@pytest.mark.parametrize("hidden", [(6,), (15, 15), (40, 9)])
+@pytest.mark.parametrize("kernel", KERNELS[:2])
+@pytest.mark.parametrize("hidden", [(6,), (15, 15), (40, 9), (70,)])
 def test_compiled_batch_step_matches_torch_on_holes_terminals_and_clipped_targets(
-    hidden: tuple[int, ...], td_clip: float | None
+    hidden: tuple[int, ...], kernel: str, td_clip: float | None, request: pytest.FixtureRequest
 ) -> None:
-    """The fused C step, the CPU default, against the torch step over many iterations: 130
-    samples (two blocks and a partial one) with evictions leaving holes, terminal samples,
-    targets clipped by an over-estimating output bias, networks whose weights differ; with
-    and without the TD errors clipped in the gradient."""
+    """The fused step, the CPU default (in C, or numba where there is no gcc or more than 64
+    units), against the torch step over many iterations: 130 samples (two blocks and a
+    partial one) with evictions leaving holes, terminal samples, targets clipped by an
+    over-estimating output bias, networks whose weights differ; with and without the TD
+    errors clipped in the gradient."""
+    with_kernel(kernel, request)
     cfg = config(
         hidden=hidden,
         density=0.35,
@@ -183,6 +209,7 @@ def test_compiled_batch_step_matches_torch_on_holes_terminals_and_clipped_target
     )
     compiled, plain = (filled(cfg, n_nets=3, n=130, compiled=c) for c in (True, False))
     assert compiled.compiled and not plain.compiled
+    assert compiled.native == (kernel == "c" and max(hidden) <= native.MAX_UNITS)
     assert (~compiled.db.valid[:, : compiled.db.used]).any(), "no holes to skip"
     for agent in (compiled, plain):
         with torch.no_grad():
@@ -350,20 +377,11 @@ def test_the_portable_build_matches_torch(monkeypatch: pytest.MonkeyPatch, tmp_p
         native.load.cache_clear()
 
 
-def test_without_a_c_compiler_the_batch_step_stays_on_torch(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
-    monkeypatch.setenv("CC", "no-such-compiler")
-    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no library built earlier to find
-    native.load.cache_clear()
-    try:
-        assert native.load() is None
-        agent = filled(config())
-        assert not agent.compiled
-        assert np.isfinite(agent.learn()).all()
-    finally:
-        native.load.cache_clear()
+def test_without_a_c_compiler_the_batch_step_runs_in_numba(no_gcc: None) -> None:
+    assert native.load() is None
+    agent = filled(config())
+    assert agent.compiled and not agent.native
+    assert np.isfinite(agent.learn()).all()
 
 
 def test_an_unwritable_cache_builds_the_step_for_this_process_only(
@@ -401,12 +419,15 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
             )
 
 
-@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
-def test_value_scale_k_shrinks_the_hidden_step_by_k_squared(compiled: bool) -> None:
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_value_scale_k_shrinks_the_hidden_step_by_k_squared(
+    kernel: str, request: pytest.FixtureRequest
+) -> None:
     """A network learning k·Q, started from the same weights with its output layer times k,
     moves its output layer k times as far (it stays k times the other's) and its hidden
     layer k² times as far: what keeps the tanh units out of saturation."""
     k = 0.1
+    compiled = with_kernel(kernel, request)
     plain = filled(config(hidden=(6,), learning_rate=0.05), compiled=compiled)
     scaled = filled(config(hidden=(6,), learning_rate=0.05, value_scale=k), compiled=compiled)
     np.testing.assert_array_equal(scaled.db.reward, k * plain.db.reward.astype(np.float32))

@@ -20,7 +20,7 @@ from schemas import LearningSample, StreamTopic, Weights, decode, encode, stream
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.control import check_weights
-from sonqld.core import native
+from sonqld.core import batch_kernel
 from sonqld.learning import StreamLearner, stream_seed
 
 
@@ -202,7 +202,7 @@ def test_the_torch_batch_step_a_gpu_learner_runs_learns_and_checkpoints_on_the_c
     publishes checkable weights and restores from its snapshot bit for bit."""
     cfg = load(CONFIG_DIR / "uris-yaw.toml")
     kernel = episode.learn(cfg, UrisPlant(UrisConfig()), seed=4, ticks=120, sweeps=2)
-    monkeypatch.setattr(native, "supports", lambda weights: False)
+    monkeypatch.setattr(batch_kernel, "supports", lambda weights: False)
     plain = episode.learn(cfg, UrisPlant(UrisConfig()), seed=4, ticks=120, sweeps=2)
     ln = episode.make_learner(cfg, cfg.behaviour(), Dof.YAW)
     assert not ln.sonql.compiled and ln.sonql.device.type == "cpu"

@@ -5,7 +5,7 @@ source, the compiler flags and the machine, so the build (≈ 1 s) happens once 
 numba's cache does for the sequential update: systemd's $CACHE_DIRECTORY for a service, else
 $XDG_CACHE_HOME or ~/.cache; where that cannot be written (a read-only home), a temporary one
 for this process. Where gcc is missing or the build fails, `load` returns None and the batch
-update stays on torch.
+update runs the same step in numba (`batch_kernel`: no compiler needed, ≈ 25 % slower).
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def _build(compiler: str, library: Path) -> bool:
         )
         if result.returncode != 0:
             log.warning(
-                "building %s failed, the batch update runs on torch:\n%s",
+                "building %s failed, the batch update runs on numba:\n%s",
                 SOURCE.name,
                 result.stderr,
             )
@@ -80,7 +80,7 @@ def load() -> ctypes.CDLL | None:
     """The compiled library, or None (logged once) where it cannot be built here."""
     compiler = shutil.which(os.environ.get("CC", "gcc"))
     if compiler is None:
-        log.warning("no C compiler: the batch update runs on torch (slower)")
+        log.warning("no C compiler: the batch update runs on numba (slower)")
         return None
     source = SOURCE.read_bytes()
     key = hashlib.sha1(

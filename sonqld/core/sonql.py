@@ -30,7 +30,7 @@ import torch
 from numba import njit
 from numpy.typing import NDArray
 
-from sonqld.core import native
+from sonqld.core import batch_kernel, native
 from sonqld.core.config import SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, init_layers
@@ -52,8 +52,9 @@ class SONQL:
         device: torch.device | str = "cpu",
         compiled: bool | None = None,
     ) -> None:
-        """`compiled`: run the batch step as the fused C kernel (`native`); None chooses it
-        wherever it runs (the CPU, with gcc present), False keeps the torch step."""
+        """`compiled`: run the batch step fused, in C (`native`) where gcc builds it, else in
+        numba (`batch_kernel`); None chooses it wherever it runs (the CPU), False keeps the
+        torch step."""
         self.config = config
         self.n_nets = n_nets
         self.device = torch.device(device)
@@ -66,15 +67,16 @@ class SONQL:
             config.scale_action(config.actions()), dtype=torch.float32, device=self.device
         )
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
-        can_compile = (  # asked only when wanted: the first ask builds the library
-            compiled is not False and config.update == "batch" and native.supports(self.weights)
+        can_compile = (
+            compiled is not False
+            and config.update == "batch"
+            and batch_kernel.supports(self.weights)
         )
         if compiled and not can_compile:
-            raise ValueError(
-                "the compiled batch step needs update='batch', the CPU, float32 layers of at "
-                f"most {native.MAX_UNITS} units and a C compiler"
-            )
+            raise ValueError("the compiled batch step needs update='batch' and the CPU")
         self.compiled = can_compile if compiled is None else compiled
+        self.native = self.compiled and native.supports(self.weights)  # the first ask builds it
+        """Whether the fused step runs in C (else in numba, as fast within ≈ 25 %)."""
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
         """`_database_key()` when `_arrays` were last current."""
@@ -207,20 +209,15 @@ class SONQL:
     def _batch_update(self, n: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
         """One batch step, compiled or in torch; returns the TD errors (T, n) and validity."""
         if self.compiled:
-            a = self._database_arrays()
-            c = self.config
-            td = native.batch_step(
-                self.weights,
-                a["inputs"],
-                a["next_inputs"],
-                a["reward"],
-                a["discount"],
-                a["valid"],
-                self.scaled_actions_np,
-                c.target_range,
-                c.learning_rate,
-                c.error_bound,
-            )
+            a, c = self._database_arrays(), self.config
+            arrays = (a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"])
+            bounds = (c.target_range, c.learning_rate, c.error_bound)
+            if self.native:
+                td = native.batch_step(self.weights, *arrays, self.scaled_actions_np, *bounds)
+            else:
+                td = batch_kernel.batch_step(
+                    self.weights, *arrays, n, self.scaled_actions_np, *bounds
+                )
             return td[:, :n], a["valid"][:, :n]
         batch = self._database_tensors(n)
         td_t = self._step(
