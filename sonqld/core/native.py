@@ -15,6 +15,7 @@ import functools
 import hashlib
 import itertools
 import logging
+import operator
 import os
 import platform
 import shutil
@@ -138,6 +139,46 @@ def _ptr(a: NDArray[np.generic] | torch.Tensor) -> ctypes.c_void_p:
     return ctypes.c_void_p(a.data_ptr() if isinstance(a, torch.Tensor) else a.ctypes.data)
 
 
+_last_call: tuple[tuple[object, ...], tuple[object, ...]] = ((), ())
+"""The arrays of the last call and their checked ctypes arguments: a learner steps the same
+arrays every iteration, and checking and wrapping them costs ≈ 25 µs a call. Holding the
+arrays keeps their memory from being reused under the cached pointers."""
+
+
+def _arguments(
+    weights: list[torch.Tensor], arrays: tuple[NDArray[np.generic], ...]
+) -> tuple[object, ...]:
+    """The ctypes arguments up to `n_actions`, after checking every array's layout."""
+    valid = arrays[4]
+    n_nets, n_samples = valid.shape
+    width = weights[0].shape[1]  # [s, a, 1]
+    expected = {
+        "inputs": (np.float32, (n_nets, n_samples, width)),
+        "next_inputs": (np.float32, (n_nets, n_samples, width - 1)),
+        "reward": (np.float32, (n_nets, n_samples)),
+        "discount": (np.float32, (n_nets, n_samples)),
+        "valid": (np.bool_, (n_nets, n_samples)),
+        "scaled_actions": (np.float32, (arrays[5].size,)),
+    }
+    for a, (name, (dtype, shape)) in zip(arrays, expected.items(), strict=True):
+        if a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
+            raise ValueError(
+                f"{name}: the compiled step needs a C-contiguous {np.dtype(dtype)} array "
+                f"{shape}, got {a.dtype} {a.shape}"
+            )
+    sizes = (ctypes.c_int * (len(weights) + 1))(width, *(w.shape[2] for w in weights))
+    pointers = (ctypes.c_void_p * len(weights))(*(w.data_ptr() for w in weights))
+    return (
+        ctypes.c_int(n_nets),
+        ctypes.c_int(n_samples),
+        ctypes.c_int(len(weights)),
+        sizes,
+        pointers,
+        *map(_ptr, arrays),
+        ctypes.c_int(arrays[5].size),
+    )
+
+
 def batch_step(
     weights: list[torch.Tensor],
     inputs: NDArray[np.float32],
@@ -152,35 +193,18 @@ def batch_step(
 ) -> NDArray[np.float32]:
     """`SONQL._step` in place on `weights`; returns the TD errors (zero where not valid,
     unclipped: `error_bound` bounds them in the gradient only)."""
+    global _last_call
     lib = load()
     assert lib is not None, "call supports() first"
-    n_nets, n_samples = valid.shape
-    width = weights[0].shape[1]  # [s, a, 1]
-    expected = {
-        "inputs": (inputs, np.float32, (n_nets, n_samples, width)),
-        "next_inputs": (next_inputs, np.float32, (n_nets, n_samples, width - 1)),
-        "reward": (reward, np.float32, (n_nets, n_samples)),
-        "discount": (discount, np.float32, (n_nets, n_samples)),
-        "valid": (valid, np.bool_, (n_nets, n_samples)),
-        "scaled_actions": (scaled_actions, np.float32, (scaled_actions.size,)),
-    }
-    for name, (a, dtype, shape) in expected.items():
-        if a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
-            raise ValueError(
-                f"{name}: the compiled step needs a C-contiguous {np.dtype(dtype)} array "
-                f"{shape}, got {a.dtype} {a.shape}"
-            )
-    sizes = (ctypes.c_int * (len(weights) + 1))(weights[0].shape[1], *(w.shape[2] for w in weights))
-    pointers = (ctypes.c_void_p * len(weights))(*(w.data_ptr() for w in weights))
-    td = np.zeros((n_nets, n_samples), np.float32)
+    arrays = (inputs, next_inputs, reward, discount, valid, scaled_actions)
+    objects = (*weights, *arrays)
+    cached, arguments = _last_call  # one read: threads stepping other learners only miss
+    if len(cached) != len(objects) or not all(map(operator.is_, cached, objects)):
+        arguments = _arguments(weights, arrays)
+        _last_call = (objects, arguments)
+    td = np.zeros(valid.shape, np.float32)
     status = lib.sonql_batch_step(
-        ctypes.c_int(n_nets),
-        ctypes.c_int(n_samples),
-        ctypes.c_int(len(weights)),
-        sizes,
-        pointers,
-        *(_ptr(a) for a, _, _ in expected.values()),
-        ctypes.c_int(scaled_actions.size),
+        *arguments,
         ctypes.c_float(target_range[0]),
         ctypes.c_float(target_range[1]),
         ctypes.c_float(learning_rate),
