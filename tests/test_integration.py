@@ -127,8 +127,8 @@ def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Pat
     summary = json.loads((out / "summary.json").read_text())
     robot = summary["robots"]["uris1"]
     versions = robot["weights_version"]  # lock-step: one version per sample learnt
-    assert 0 < versions["x"] < versions["yaw"] - 20  # seed 0 loses the target ≈ 50 ticks
-    assert summary["run"]["wall_seconds"] < 60  # ≈ 4 s; 20 waits for x would take 100 s
+    assert 0 < versions["x"] < versions["yaw"] - 10  # x skips the ticks seed 0 loses the target
+    assert summary["run"]["wall_seconds"] < 45  # ≈ 4 s; 11 waits for x would take 55 s
     cfg = AppConfig.model_validate_json((out / "config.json").read_text())
     curves = {d: robot["reward_curve"][d.value]["avg20"] for d in Dof}
     ticks = len(curves[Dof.X]) + 1
