@@ -14,7 +14,6 @@ latter gives an unbiased estimate of the expected episode length (docs/results.m
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import numba
 import numpy as np
@@ -22,6 +21,7 @@ import torch
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
+from sonqld.core.batch_kernel import rational_tanh
 from sonqld.core.config import SONQLConfig
 from sonqld.core.network import Layers
 from sonqld.core.torch_network import augment, q_all_actions
@@ -112,24 +112,6 @@ LANES = 64
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _tanh(x: Any) -> Any:  # float32 in, float32 out (numba types it)
-    """tanh as Eigen's rational minimax approximation (degree 13 over 6), within 3e-7 (float32);
-    the batch step's (`sonqld/core/batch_step.c`)."""
-    x = min(max(x, np.float32(-7.90531110763549805)), np.float32(7.90531110763549805))
-    x2 = x * x
-    p = x2 * np.float32(-2.76076847742355e-16) + np.float32(2.00018790482477e-13)
-    p = p * x2 + np.float32(-8.60467152213735e-11)
-    p = p * x2 + np.float32(5.12229709037114e-08)
-    p = p * x2 + np.float32(1.48572235717979e-05)
-    p = p * x2 + np.float32(6.37261928875436e-04)
-    p = p * x2 + np.float32(4.89352455891786e-03)
-    q = x2 * np.float32(1.19825839466702e-06) + np.float32(1.18534705686654e-04)
-    q = q * x2 + np.float32(2.26843463243900e-03)
-    q = q * x2 + np.float32(4.89352518554385e-03)
-    return x * p / q
-
-
-@numba.njit(cache=True, error_model="numpy")
 def _greedy_kernel(
     w1: NDArray[np.float32],
     b1: NDArray[np.float32],
@@ -187,7 +169,7 @@ def _greedy_kernel(
                 for u in range(width):
                     wa, wb, c = w1[t, u, 0], w1[t, u, 1], bias[u]
                     for lane in range(LANES):
-                        h[u, lane] = _tanh(s0[lane] * wa + s1[lane] * wb + c)
+                        h[u, lane] = rational_tanh(s0[lane] * wa + s1[lane] * wb + c)
                 for k in range(n_hidden):
                     for o in range(width):
                         c = bh[t, k, o]
@@ -198,7 +180,7 @@ def _greedy_kernel(
                             for lane in range(LANES):
                                 h_next[o, lane] += w * h[u, lane]
                         for lane in range(LANES):
-                            h_next[o, lane] = _tanh(h_next[o, lane])
+                            h_next[o, lane] = rational_tanh(h_next[o, lane])
                     h, h_next = h_next, h
                 for lane in range(LANES):
                     q[lane] = bo[t]

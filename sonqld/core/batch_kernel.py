@@ -53,8 +53,9 @@ Q6, Q4, Q2, Q0 = (
 
 
 @njit(inline="always", error_model="numpy", fastmath={"contract"})
-def _tanh(x):  # type: ignore[no-untyped-def]
-    """Eigen's rational minimax tanh (degree 13 over 6), within 3e-7: torch's costs 3.4 ns."""
+def rational_tanh(x):  # type: ignore[no-untyped-def]
+    """Eigen's rational minimax tanh (degree 13 over 6), within 3e-7: torch's costs 3.4 ns.
+    The C kernel's, and the greedy evaluation's (`sonqld_bench.evaluation`)."""
     x = min(max(x, -TANH_CLAMP), TANH_CLAMP)
     x2 = x * x
     p = x2 * P13 + P11
@@ -134,7 +135,7 @@ def _dense(w, t, n_in, n_out, inp, out, hidden):  # type: ignore[no-untyped-def]
     if hidden:
         for o in range(n_computed):
             for k in range(BLOCK):
-                out[o, k] = _tanh(out[o, k])
+                out[o, k] = rational_tanh(out[o, k])
     if hidden:
         for k in range(BLOCK):
             out[n_out - 1, k] = F(1.0)
@@ -226,7 +227,7 @@ def _batch_step(  # type: ignore[no-untyped-def]
                 if n_layers > 1:
                     for o in range(n_first):
                         for k in range(BLOCK):
-                            h[o, k] = _tanh(h[o, k])
+                            h[o, k] = rational_tanh(h[o, k])
                     for k in range(BLOCK):
                         h[n_first, k] = F(1.0)
                 _forward(weights, t, act, 1)
