@@ -13,6 +13,7 @@ latter gives an unbiased estimate of the expected episode length (docs/results.m
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numba
@@ -88,8 +89,10 @@ def greedy_lengths(
         wh[:, i], bh[:, i] = w, b
     wo, bo = layers[-1]
     actions = config.scale_action(config.actions()).astype(np.float32)
+    if actions.size > FORCES.size:
+        raise ValueError(f"the mountain car has {FORCES.size} actions, the config {actions.size}")
     lengths = np.empty(position.shape, np.int64)
-    _greedy_kernel(
+    _greedy_kernel(actions.size)(
         np.ascontiguousarray(w1, np.float32),
         np.ascontiguousarray(b1, np.float32),
         wh,
@@ -111,109 +114,133 @@ LANES = 64
 """Episodes the kernel advances side by side per network (its innermost loops run over them)."""
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _greedy_kernel(
-    w1: NDArray[np.float32],
-    b1: NDArray[np.float32],
-    wh: NDArray[np.float32],
-    bh: NDArray[np.float32],
-    wo: NDArray[np.float32],
-    bo: NDArray[np.float32],
-    actions: NDArray[np.float32],
-    forces: NDArray[np.float64],
-    state_low: NDArray[np.float64],
-    state_high: NDArray[np.float64],
-    position: NDArray[np.float64],
-    velocity: NDArray[np.float64],
-    lengths: NDArray[np.int64],
-) -> None:
-    """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
-    takes the next start, so the lanes stay full until the starts run out. Plain IEEE
-    arithmetic (no fastmath), so the result does not depend on the CPU."""
-    n_nets, n_episodes = position.shape
-    n_hidden, width = wh.shape[1], w1.shape[1]
-    n_actions = actions.size
-    p = np.zeros(LANES)
-    v = np.zeros(LANES)
-    steps = np.zeros(LANES, np.int64)
-    episode = np.zeros(LANES, np.int64)
-    s0 = np.zeros(LANES, np.float32)
-    s1 = np.zeros(LANES, np.float32)
-    h = np.zeros((width, LANES), np.float32)
-    h_next = np.zeros((width, LANES), np.float32)
-    q = np.zeros(LANES, np.float32)
-    best_q = np.zeros(LANES, np.float32)
-    best = np.zeros(LANES, np.int64)
-    bias = np.zeros(width, np.float32)
-    span0, span1 = state_high[0] - state_low[0], state_high[1] - state_low[1]
-    for t in range(n_nets):
-        next_start = 0
-        for lane in range(LANES):
-            if next_start < n_episodes:
-                episode[lane] = next_start
-                p[lane] = position[t, next_start]
-                v[lane] = velocity[t, next_start]
-                next_start += 1
-            else:
-                episode[lane] = -1
-            steps[lane] = 0
-        running = min(LANES, n_episodes)
-        while running > 0:
+@functools.cache
+def _greedy_kernel(n_actions: int) -> Callable[..., None]:
+    """The kernel for `n_actions` actions (compiled once per count, cached on disk as numba
+    caches any function). The hidden and output layers run on every action's copy of the
+    lanes in one pass, n_actions × LANES long: LLVM vectorises a loop only where its count is a
+    constant, and one pass loads each weight once for all actions (≈ 1.25x faster than a pass
+    per action, bit for bit the same sums)."""
+    wide = n_actions * LANES
+
+    @numba.njit(cache=True, error_model="numpy")
+    def kernel(
+        w1: NDArray[np.float32],
+        b1: NDArray[np.float32],
+        wh: NDArray[np.float32],
+        bh: NDArray[np.float32],
+        wo: NDArray[np.float32],
+        bo: NDArray[np.float32],
+        actions: NDArray[np.float32],
+        forces: NDArray[np.float64],
+        state_low: NDArray[np.float64],
+        state_high: NDArray[np.float64],
+        position: NDArray[np.float64],
+        velocity: NDArray[np.float64],
+        lengths: NDArray[np.int64],
+    ) -> None:
+        """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
+        takes the next start, so the lanes stay full until the starts run out. Lane a·LANES + e
+        holds episode e's network under action a. Plain IEEE arithmetic (no fastmath), so the
+        result does not depend on the CPU."""
+        n_nets, n_episodes = position.shape
+        n_hidden, width = wh.shape[1], w1.shape[1]
+        p = np.zeros(LANES)
+        v = np.zeros(LANES)
+        steps = np.zeros(LANES, np.int64)
+        episode = np.zeros(LANES, np.int64)
+        s0 = np.zeros(LANES, np.float32)
+        s1 = np.zeros(LANES, np.float32)
+        state_part = np.zeros((width, LANES), np.float32)
+        h = np.zeros((width, wide), np.float32)
+        h_next = np.zeros((width, wide), np.float32)
+        q = np.zeros(wide, np.float32)
+        span0, span1 = state_high[0] - state_low[0], state_high[1] - state_low[1]
+        for t in range(n_nets):
+            next_start = 0
             for lane in range(LANES):
-                # SONQLConfig.scale_state, then float32
-                s0[lane] = np.float32(2.0 * (p[lane] - state_low[0]) / span0 - 1.0)
-                s1[lane] = np.float32(2.0 * (v[lane] - state_low[1]) / span1 - 1.0)
-            for a in range(n_actions):
+                if next_start < n_episodes:
+                    episode[lane] = next_start
+                    p[lane] = position[t, next_start]
+                    v[lane] = velocity[t, next_start]
+                    next_start += 1
+                else:
+                    episode[lane] = -1
+                steps[lane] = 0
+            running = min(LANES, n_episodes)
+            while running > 0:
+                for lane in range(LANES):
+                    # SONQLConfig.scale_state, then float32
+                    s0[lane] = np.float32(2.0 * (p[lane] - state_low[0]) / span0 - 1.0)
+                    s1[lane] = np.float32(2.0 * (v[lane] - state_low[1]) / span1 - 1.0)
+                # the first layer: the state's share is the same for every action
                 for u in range(width):
-                    bias[u] = b1[t, u] + actions[a] * w1[t, u, 2]
-                for u in range(width):
-                    wa, wb, c = w1[t, u, 0], w1[t, u, 1], bias[u]
+                    wp, wv = w1[t, u, 0], w1[t, u, 1]
                     for lane in range(LANES):
-                        h[u, lane] = rational_tanh(s0[lane] * wa + s1[lane] * wb + c)
+                        state_part[u, lane] = s0[lane] * wp + s1[lane] * wv
+                for a in range(n_actions):
+                    for u in range(width):
+                        c = b1[t, u] + actions[a] * w1[t, u, 2]
+                        for lane in range(LANES):
+                            h[u, a * LANES + lane] = rational_tanh(state_part[u, lane] + c)
                 for k in range(n_hidden):
                     for o in range(width):
-                        c = bh[t, k, o]
-                        for lane in range(LANES):
-                            h_next[o, lane] = c
-                        for u in range(width):
-                            w = wh[t, k, o, u]
-                            for lane in range(LANES):
-                                h_next[o, lane] += w * h[u, lane]
-                        for lane in range(LANES):
+                        _weighted_sum(h_next[o], h, wh[t, k, o], bh[t, k, o], wide)
+                        for lane in range(wide):
                             h_next[o, lane] = rational_tanh(h_next[o, lane])
                     h, h_next = h_next, h
+                _weighted_sum(q, h, wo[t], bo[t], wide)
                 for lane in range(LANES):
-                    q[lane] = bo[t]
-                for u in range(width):
-                    w = wo[t, u]
-                    for lane in range(LANES):
-                        q[lane] += w * h[u, lane]
-                for lane in range(LANES):
-                    if a == 0 or q[lane] > best_q[lane]:
-                        best_q[lane] = q[lane]
-                        best[lane] = a
-            for lane in range(LANES):
-                if episode[lane] < 0:
-                    continue
-                # mountain_car.step_batch, one car
-                x = p[lane]
-                speed = v[lane] + forces[best[lane]] * mc.FORCE + np.cos(3.0 * x) * (-mc.GRAVITY)
-                speed = min(max(speed, -mc.MAX_SPEED), mc.MAX_SPEED)
-                x = min(max(x + speed, mc.MIN_POSITION), mc.MAX_POSITION)
-                if x == mc.MIN_POSITION and speed < 0.0:
-                    speed = 0.0
-                steps[lane] += 1
-                if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
-                    lengths[t, episode[lane]] = steps[lane]
-                    steps[lane] = 0
-                    if next_start < n_episodes:
-                        episode[lane] = next_start
-                        x, speed = position[t, next_start], velocity[t, next_start]
-                        next_start += 1
-                    else:
-                        episode[lane] = -1
-                        running -= 1
-                p[lane], v[lane] = x, speed
+                    if episode[lane] < 0:
+                        continue
+                    best, best_q = 0, q[lane]  # the first of equal maxima, as argmax
+                    for a in range(1, n_actions):
+                        if q[a * LANES + lane] > best_q:
+                            best, best_q = a, q[a * LANES + lane]
+                    # mountain_car.step_batch, one car
+                    x = p[lane]
+                    speed = v[lane] + forces[best] * mc.FORCE + np.cos(3.0 * x) * (-mc.GRAVITY)
+                    speed = min(max(speed, -mc.MAX_SPEED), mc.MAX_SPEED)
+                    x = min(max(x + speed, mc.MIN_POSITION), mc.MAX_POSITION)
+                    if x == mc.MIN_POSITION and speed < 0.0:
+                        speed = 0.0
+                    steps[lane] += 1
+                    if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
+                        lengths[t, episode[lane]] = steps[lane]
+                        steps[lane] = 0
+                        if next_start < n_episodes:
+                            episode[lane] = next_start
+                            x, speed = position[t, next_start], velocity[t, next_start]
+                            next_start += 1
+                        else:
+                            episode[lane] = -1
+                            running -= 1
+                    p[lane], v[lane] = x, speed
+
+    return kernel
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _weighted_sum(out, inputs, weights, bias, n_lanes):  # type: ignore[no-untyped-def]
+    """out = bias + Σ_u weights[u] · inputs[u] over the first n_lanes lanes, summed in the order
+    of u, four inputs a pass (`batch_kernel._accumulate`: LLVM cannot keep the row of sums in
+    registers, so each pass takes it through memory once)."""
+    for lane in range(n_lanes):
+        out[lane] = bias
+    width = weights.size
+    u = 0
+    while u + 4 <= width:
+        w0, w1, w2, w3 = weights[u], weights[u + 1], weights[u + 2], weights[u + 3]
+        for lane in range(n_lanes):
+            acc = out[lane] + w0 * inputs[u, lane]
+            acc += w1 * inputs[u + 1, lane]
+            acc += w2 * inputs[u + 2, lane]
+            out[lane] = acc + w3 * inputs[u + 3, lane]
+        u += 4
+    for j in range(u, width):
+        w = weights[j]
+        for lane in range(n_lanes):
+            out[lane] += w * inputs[j, lane]
 
 
 def greedy_lengths_torch(

@@ -77,9 +77,10 @@ def test_batched_greedy_evaluation_matches_the_single_network_one() -> None:
 def test_greedy_kernel_matches_the_torch_evaluation() -> None:
     """The numba kernel against the numpy/torch loop it replaced, on random networks (long
     episodes, many cut at 200) and on networks of 1 and 2 hidden layers; starts fewer than its
-    lanes and many more, so that lanes refill and run dry."""
-    for hidden, seed in (((15, 15), 0), ((8,), 1), ((15, 15, 15), 2)):
-        cfg = bench.MOUNTAIN_CAR.model_copy(update={"hidden": hidden})
+    lanes and many more, so that lanes refill and run dry; two actions (forces −1 and 0) as
+    well as three, since the kernel is compiled per action count."""
+    for hidden, seed, n_actions in (((15, 15), 0, 3), ((8,), 1, 2), ((15, 15, 15), 2, 3)):
+        cfg = bench.MOUNTAIN_CAR.model_copy(update={"hidden": hidden, "n_actions": n_actions})
         layers = init_layers(cfg.layer_sizes, np.random.default_rng(seed), n_nets=3)
         for n in (5, 700):
             p, v = fresh_starts((seed, n), 3 * n)
