@@ -51,6 +51,18 @@ def episode_lengths(
     return length
 
 
+@numba.njit(cache=True, inline="always")
+def car_step(position: float, velocity: float, force: float) -> tuple[float, float]:
+    """`mountain_car.step_batch` for one car inside numba kernels: the same operations in the
+    same order, so the same bits."""
+    v = velocity + force * mc.FORCE + np.cos(3.0 * position) * (-mc.GRAVITY)
+    v = min(max(v, -mc.MAX_SPEED), mc.MAX_SPEED)
+    p = min(max(position + v, mc.MIN_POSITION), mc.MAX_POSITION)
+    if p == mc.MIN_POSITION and v < 0.0:
+        v = 0.0
+    return p, v
+
+
 def fixed_starts(n: int, seed: int = 2003) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A reproducible set of `n` random starts, shared by every method's final evaluation."""
     return mc.random_starts(np.random.default_rng(seed), n)
@@ -197,13 +209,7 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
                     for a in range(1, n_actions):
                         if q[a * LANES + lane] > best_q:
                             best, best_q = a, q[a * LANES + lane]
-                    # mountain_car.step_batch, one car
-                    x = p[lane]
-                    speed = v[lane] + forces[best] * mc.FORCE + np.cos(3.0 * x) * (-mc.GRAVITY)
-                    speed = min(max(speed, -mc.MAX_SPEED), mc.MAX_SPEED)
-                    x = min(max(x + speed, mc.MIN_POSITION), mc.MAX_POSITION)
-                    if x == mc.MIN_POSITION and speed < 0.0:
-                        speed = 0.0
+                    x, speed = car_step(p[lane], v[lane], forces[best])
                     steps[lane] += 1
                     if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
                         lengths[t, episode[lane]] = steps[lane]

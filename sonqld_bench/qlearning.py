@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
 from sonqld_bench import evaluation
-from sonqld_bench.evaluation import Policy
+from sonqld_bench.evaluation import Policy, car_step
 
 POSITION_BINS = 180
 """Over the whole track [-1.2, 0.6]: 0.01 wide (the last ten bins are only ever the goal)."""
@@ -125,11 +125,7 @@ def _learn(
     i, j = _bins(p, v)
     for _ in range(iterations):
         a = int(3.0 * _uniform(rng)) if _uniform(rng) < EPSILON else _argmax3(table, i, j)
-        v2 = v + _FORCES[a] * mc.FORCE + np.cos(3.0 * p) * (-mc.GRAVITY)
-        v2 = min(max(v2, -mc.MAX_SPEED), mc.MAX_SPEED)
-        p2 = min(max(p + v2, mc.MIN_POSITION), mc.MAX_POSITION)
-        if p2 == mc.MIN_POSITION and v2 < 0.0:
-            v2 = 0.0
+        p2, v2 = car_step(p, v, _FORCES[a])
         steps += 1
         goal = p2 >= mc.GOAL_POSITION
         i2, j2 = _bins(p2, v2)
@@ -144,8 +140,28 @@ def _learn(
     state[0], state[1], state[2] = p, v, steps
 
 
+@njit(cache=True)
+def table_lengths(
+    table: NDArray[np.float64], position: NDArray[np.float64], velocity: NDArray[np.float64]
+) -> NDArray[np.int64]:
+    """Episode lengths of the table's greedy policy from each start (≤ 200): the same episodes
+    as `evaluation.episode_lengths(greedy_table_policy(table), ...)`, without the numpy
+    temporaries that push the table out of the cache between learning chunks."""
+    lengths = np.full(position.size, mc.MAX_STEPS, np.int64)
+    for k in range(position.size):
+        p, v = position[k], velocity[k]
+        for step in range(1, mc.MAX_STEPS + 1):
+            i, j = _bins(p, v)
+            p, v = car_step(p, v, _FORCES[_argmax3(table, i, j)])
+            if p >= mc.GOAL_POSITION:
+                lengths[k] = step
+                break
+    return lengths
+
+
 def greedy_table_policy(table: NDArray[np.float64]) -> Policy:
-    """The greedy policy of a (180, 150, 3) table, as `evaluation.episode_lengths` wants it."""
+    """The greedy policy of a (180, 150, 3) table, as `evaluation.episode_lengths` wants it
+    (`table_lengths`' reference in the tests)."""
 
     def policy(p: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.int64]:
         i, j = _bins_batch(p, v)
@@ -180,13 +196,11 @@ def run_qlearning(
         learn_cpu_s += time.process_time() - cpu
         done += chunk
         p, v = mc.random_starts(rng, eval_episodes)
-        lengths = evaluation.episode_lengths(greedy_table_policy(table), p, v)
+        lengths = table_lengths(table, p, v)
         curve_iterations.append(done)
         curve_lengths.append(float(lengths.mean()))
-    fixed = evaluation.episode_lengths(greedy_table_policy(table), *evaluation.fixed_starts(10_000))
-    fresh = evaluation.episode_lengths(
-        greedy_table_policy(table), *evaluation.fresh_starts((seed, 4), fresh_episodes)
-    )
+    fixed = table_lengths(table, *evaluation.fixed_starts(10_000))
+    fresh = table_lengths(table, *evaluation.fresh_starts((seed, 4), fresh_episodes))
     return QLearningResult(
         seed=seed,
         curve_iterations=curve_iterations,

@@ -55,6 +55,19 @@ def test_greedy_table_policy_reads_the_right_cell() -> None:
     np.testing.assert_array_equal(policy(p, v), [2, 1, 0])
 
 
+def test_table_kernel_runs_the_episodes_of_the_numpy_loop() -> None:
+    """`table_lengths` against `episode_lengths` with the table's greedy policy: a random table
+    (long episodes, many cut at 200) and one after 1e6 iterations of learning."""
+    rng = np.random.default_rng(5)
+    random_table = rng.uniform(-1.0, 1.0, (qlearning.POSITION_BINS, qlearning.VELOCITY_BINS, 3))
+    learnt = qlearning.run_qlearning(1, iterations=1_000_000, eval_every=1_000_000).table
+    p, v = mc.random_starts(rng, 3000)
+    for table in (random_table, learnt):
+        reference = evaluation.episode_lengths(qlearning.greedy_table_policy(table), p, v)
+        np.testing.assert_array_equal(qlearning.table_lengths(table, p, v), reference)
+    assert (reference < mc.MAX_STEPS).mean() > 0.5  # most of the learnt episodes reach the goal
+
+
 @pytest.fixture(scope="module")
 def small_optimum() -> optimum.OptimumResult:
     """A coarser cascade than the default (801² nodes, 1000² cells): seconds, not a minute."""
