@@ -8,13 +8,14 @@ database tracks a changing environment.
 
 Storage is a set of fixed-capacity arrays with a validity mask, one row per independent
 database (benchmark trials run side by side); a new sample takes the lowest free slot, so the
-occupied prefix stays compact. An insert costs one vectorised distance computation over that
-prefix, O(size), with no Python loop over samples.
+occupied prefix stays compact. An insert costs one pass over that prefix, O(size), compiled
+(`_evict`: numpy's dozen calls cost more than the arithmetic at a few hundred samples).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 F32 = NDArray[np.float32]
@@ -75,13 +76,12 @@ class SampleDatabase:
         key = np.concatenate(
             [state, action[:, None], scaled_reward[:, None]], axis=1, dtype=np.float32
         )
-        # the new key repeated along each row: a broadcast over a last axis of 4 costs 6x more
-        stored = self.key[:, : self.used].reshape(self.n_dbs, -1)
-        diff = (stored - np.tile(key, (1, self.used))).reshape(self.n_dbs, self.used, key.shape[1])
-        d2 = np.einsum("tnk,tnk->tn", diff, diff)
-        evict = self.valid[:, : self.used] & (d2 < self.density**2)
-        self.valid[:, : self.used] &= ~evict
-        slot = self._free_slots()
+        evicted = np.zeros(self.n_dbs, np.int64)
+        slot = np.zeros(self.n_dbs, np.int64)
+        _evict(self.key, self.valid, self.used, key, np.float32(self.density**2), evicted, slot)
+        if (slot < 0).any():  # full rows: their first free slot is the first of the new half
+            slot[slot < 0] = self.capacity
+            self._grow()
         rows = np.arange(self.n_dbs)
         self.state[rows, slot] = state
         self.action[rows, slot] = action
@@ -95,14 +95,7 @@ class SampleDatabase:
         self.used = max(self.used, int(slot.max()) + 1)
         self.slots = slot
         self.changes += 1
-        return evict.sum(axis=1)
-
-    def _free_slots(self) -> NDArray[np.int64]:
-        free = ~self.valid
-        if not free.any(axis=1).all():
-            self._grow()
-            free = ~self.valid
-        return np.argmax(free, axis=1)
+        return evicted
 
     def _grow(self) -> None:
         """Double the capacity; only reached while τ still lets the database grow."""
@@ -111,3 +104,37 @@ class SampleDatabase:
             new = np.zeros((old.shape[0], 2 * old.shape[1], *old.shape[2:]), old.dtype)
             new[:, : old.shape[1]] = old
             setattr(self, name, new)
+
+
+@njit(cache=True, error_model="numpy")
+def _evict(keys, valid, used, key, density2, evicted, slot):  # type: ignore[no-untyped-def]
+    """Per database t: invalidate the samples of the prefix [:used] whose key lies closer than
+    τ to key[t] (squared distance below `density2`, in float32), count them into evicted[t],
+    and set slot[t] to the lowest free slot (−1 where the row is full). The squares are summed
+    four at a time in pairs, (d0² + d1²) + (d2² + d3²), as numpy's einsum sums them: for keys
+    of up to four variables (states of two) the same samples are evicted bit for bit."""
+    n_dbs, capacity, width = keys.shape
+    for t in range(n_dbs):
+        free = -1
+        for n in range(used):
+            if valid[t, n]:
+                distance2 = np.float32(0.0)
+                k = 0
+                while k + 4 <= width:
+                    d0 = keys[t, n, k] - key[t, k]
+                    d1 = keys[t, n, k + 1] - key[t, k + 1]
+                    d2 = keys[t, n, k + 2] - key[t, k + 2]
+                    d3 = keys[t, n, k + 3] - key[t, k + 3]
+                    distance2 += (d0 * d0 + d1 * d1) + (d2 * d2 + d3 * d3)
+                    k += 4
+                for j in range(k, width):
+                    d = keys[t, n, j] - key[t, j]
+                    distance2 += d * d
+                if distance2 < density2:
+                    valid[t, n] = False
+                    evicted[t] += 1
+            if free < 0 and not valid[t, n]:
+                free = n
+        if free < 0 and used < capacity:
+            free = used
+        slot[t] = free
