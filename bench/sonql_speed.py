@@ -16,7 +16,8 @@ import time
 import numpy as np
 import torch
 
-from sonqld.core import SampleDatabase, SONQLConfig
+from sonqld.core import SONQLConfig
+from sonqld.core.database import SampleDatabase
 from sonqld.core.sonql import SONQL
 from sonqld_bench.mountain_car import MOUNTAIN_CAR
 

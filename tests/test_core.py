@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from sonqld.core import SampleDatabase, SONQLConfig, epsilon_greedy, forward_numpy, native, q_values
+from sonqld.core import SONQLConfig, epsilon_greedy, forward_numpy, native, q_values
+from sonqld.core.database import SampleDatabase
 from sonqld.core.network import init_layers, select
 from sonqld.core.policy import epsilon_greedy_one
 from sonqld.core.sonql import SONQL
