@@ -54,7 +54,10 @@ def episode_lengths(
 @numba.njit(cache=True, inline="always")
 def car_step(position: float, velocity: float, force: float) -> tuple[float, float]:
     """`mountain_car.step_batch` for one car inside numba kernels: the same operations in the
-    same order, so the same bits."""
+    same order, so the same bits wherever numpy's cos is the C library's (on AVX-512 CPUs
+    numpy has its own vector cos, which can differ in the last bit). numba's on-disk cache
+    does not see an edit here from the kernels of other files that call it
+    (`qlearning`): clear their __pycache__ after one."""
     v = velocity + force * mc.FORCE + np.cos(3.0 * position) * (-mc.GRAVITY)
     v = min(max(v, -mc.MAX_SPEED), mc.MAX_SPEED)
     p = min(max(position + v, mc.MIN_POSITION), mc.MAX_POSITION)
@@ -89,6 +92,10 @@ def greedy_lengths(
     within float32 rounding (tanh: a rational approximation within 3e-7 here, 2σ(2h) − 1 in
     torch).
     """
+    if config.n_actions > FORCES.size:
+        raise ValueError(
+            f"the mountain car has {FORCES.size} actions, the config {config.n_actions}"
+        )
     widths = {w.shape[1] for w, _ in layers[:-1]}
     if len(widths) != 1 or layers[0][0].shape[2] != 3 or len(config.state_low) != 2:
         return greedy_lengths_torch(layers, config, position, velocity)
@@ -101,8 +108,6 @@ def greedy_lengths(
         wh[:, i], bh[:, i] = w, b
     wo, bo = layers[-1]
     actions = config.scale_action(config.actions()).astype(np.float32)
-    if actions.size > FORCES.size:
-        raise ValueError(f"the mountain car has {FORCES.size} actions, the config {actions.size}")
     lengths = np.empty(position.shape, np.int64)
     _greedy_kernel(actions.size)(
         np.ascontiguousarray(w1, np.float32),
@@ -123,7 +128,8 @@ def greedy_lengths(
 
 
 LANES = 64
-"""Episodes the kernel advances side by side per network (its innermost loops run over them)."""
+"""Episodes the kernel advances side by side per network (its innermost loops run over them,
+or over every action's copy of them, n_actions × LANES)."""
 
 
 @functools.cache
@@ -152,9 +158,9 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
         lengths: NDArray[np.int64],
     ) -> None:
         """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
-        takes the next start, so the lanes stay full until the starts run out. Lane a·LANES + e
-        holds episode e's network under action a. Plain IEEE arithmetic (no fastmath), so the
-        result does not depend on the CPU."""
+        takes the next start, so the lanes stay full until the starts run out. In the layers'
+        passes, lane a·LANES + e holds lane e's state under action a. Plain IEEE arithmetic (no
+        fastmath), so the Q values do not depend on the CPU."""
         n_nets, n_episodes = position.shape
         n_hidden, width = wh.shape[1], w1.shape[1]
         p = np.zeros(LANES)

@@ -92,6 +92,14 @@ def test_greedy_kernel_matches_the_torch_evaluation() -> None:
             assert abs(kernel.mean() - reference.mean()) < 0.2
 
 
+def test_more_actions_than_the_car_has_forces_is_an_error() -> None:
+    cfg = bench.MOUNTAIN_CAR.model_copy(update={"n_actions": 5})
+    layers = init_layers(cfg.layer_sizes, np.random.default_rng(0), n_nets=1)
+    p, v = fixed_starts(10)
+    with pytest.raises(ValueError, match="the mountain car has 3 actions, the config 5"):
+        greedy_lengths(layers, cfg, p[None], v[None])
+
+
 def test_fresh_starts_are_seeded_and_differ_from_the_fixed_set() -> None:
     a, b = fresh_starts((0, 4, 1), 1000), fresh_starts((0, 4, 1), 1000)
     np.testing.assert_array_equal(a[0], b[0])

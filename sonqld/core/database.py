@@ -76,6 +76,11 @@ class SampleDatabase:
         key = np.concatenate(
             [state, action[:, None], scaled_reward[:, None]], axis=1, dtype=np.float32
         )
+        if key.shape != (self.n_dbs, self.key.shape[2]) or not 0 <= self.used <= self.capacity:
+            raise ValueError(  # the compiled pass below checks no bounds
+                f"an insert needs one key of {self.key.shape[2]} per database ({self.n_dbs}) "
+                f"and a prefix within the capacity, got {key.shape} and {self.used}"
+            )
         evicted = np.zeros(self.n_dbs, np.int64)
         slot = np.zeros(self.n_dbs, np.int64)
         _evict(self.key, self.valid, self.used, key, np.float32(self.density**2), evicted, slot)
