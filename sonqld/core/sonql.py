@@ -124,10 +124,11 @@ class SONQL:
             td, valid = self._batch_update(n)
         else:
             td, valid = self._sequential_sweep(n)
-        self.updates += self.db.sizes()
+        sizes = valid.sum(axis=1)  # the database's sizes: nothing valid lies past the prefix
+        self.updates += sizes
         self.iterations += 1
         self._update_average()
-        counts = np.maximum(valid.sum(axis=1), 1)
+        counts = np.maximum(sizes, 1)
         return (np.where(valid, td.astype(np.float64) ** 2, 0.0).sum(axis=1) / counts).astype(
             np.float64
         )
