@@ -30,9 +30,10 @@ from numpy.typing import NDArray
 
 from schemas import LearningSample, Telemetry, Weights, WireMessage
 from sonqld.appconfig import AppConfig, Change
-from sonqld.contract import Behaviour
-from sonqld.core import Layers, q_values
-from sonqld.core.config import SONQLConfig
+from sonqld.contract import Behaviour, Sensed
+from sonqld.core import Layers
+from sonqld.core.config import SONQLConfig, inside, widened
+from sonqld.core.network import ActionInputs
 from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 
 AVERAGE_WINDOW = 20
@@ -123,6 +124,25 @@ class _Learnt:
     """Whether the last proposal was a random action."""
     tick_proposed: int = -1
     """The tick of the last proposal."""
+    inputs: ActionInputs = field(init=False)
+    """The network's inputs for every action, the state written per tick."""
+    state_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
+    reward_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
+    """What `config.out_of_range` accepts, widened once: it checks every tick."""
+
+    def __post_init__(self) -> None:
+        c = self.config
+        self.inputs = ActionInputs(self.scaled_actions, c.state_dim)
+        self.state_bounds = widened(c.state_low, c.state_high)
+        self.reward_bounds = widened((c.reward_low,), (c.reward_high,))
+
+    def out_of_range(self, now: Sensed) -> bool:
+        """`config.out_of_range(now.state, None, now.reward, now.end_state or ())`."""
+        return not (
+            inside(now.state, *self.state_bounds)
+            and inside((now.reward,), *self.reward_bounds)
+            and (now.end_state is None or inside(now.end_state, *self.state_bounds))
+        )
 
 
 @dataclass(frozen=True)
@@ -270,8 +290,7 @@ class Controller:
         """
         sensed = self.behaviour.sense(reading, list(self.learnt))
         for dof, now in sensed.items():  # a behaviour's bug must not reach the network
-            config = self.learnt[dof].config
-            if config.out_of_range(now.state, None, now.reward, now.end_state or ()):
+            if self.learnt[dof].out_of_range(now):
                 self.rejections[f"{self.reading_topic}:out_of_range"] += 1
                 return None
         self.last_seq, self.last_stamp = reading.seq, reading.stamp
@@ -347,9 +366,8 @@ class Controller:
             slot.exploring = True
             return slot.proposed
         assert slot.state is not None
-        s = slot.config.scale_state(np.asarray(slot.state))
-        q = q_values(slot.layers, s, slot.scaled_actions)
-        if not np.isfinite(q).all():  # unreachable with checked weights: never act on it
+        q = slot.inputs.q_values(slot.layers, slot.config.scale_one_state(slot.state))
+        if not math.isfinite(q.sum()):  # unreachable with checked weights: never act on it
             self.rejections[f"weights/{dof}:non_finite_q"] += 1
             slot.exploring = False
             return self.behaviour.dofs[dof].safe_action
@@ -419,7 +437,7 @@ class Controller:
             proposed_action=slot.proposed,
             executed_action=slot.executed,
             reward=slot.reward,
-            avg_reward_20=float(np.mean(slot.rewards)) if slot.rewards else None,
+            avg_reward_20=math.fsum(slot.rewards) / len(slot.rewards) if slot.rewards else None,
             epsilon=slot.epsilon,
             weights_version=slot.version,
             lateness=lateness,

@@ -8,7 +8,9 @@ import pytest
 
 from schemas import encode
 from schemas.examples import examples
-from sonqld.core.network import init_layers, network_inputs, q_values
+from sonqld.behaviours.uris import nearest
+from sonqld.core.config import RANGE_MARGIN, SONQLConfig, inside, widened, within
+from sonqld.core.network import ActionInputs, init_layers, network_inputs, q_values
 from sonqld.core.policy import epsilon_greedy_one
 
 
@@ -30,6 +32,57 @@ def test_one_network_forward_is_the_batched_formula(sizes: tuple[int, ...]) -> N
         s = rng.uniform(-1.0, 1.0, sizes[0] - 1)
         want = plain_forward(layers, network_inputs(s, actions))
         assert q_values(layers, s, actions).tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("sizes", [(3, 6, 1), (3, 15, 15, 1), (5, 12, 1)])
+def test_the_tick_s_action_inputs_give_q_values_bit_for_bit(sizes: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(9)
+    actions = np.linspace(-1.0, 1.0, 21)
+    inputs = ActionInputs(actions, sizes[0] - 1)
+    for _ in range(200):
+        layers = [(w[0] * rng.uniform(0.1, 8.0), b[0]) for w, b in init_layers(sizes, rng)]
+        s = rng.uniform(-1.2, 1.2, sizes[0] - 1)
+        got = inputs.q_values(layers, s.tolist())
+        assert got.tobytes() == q_values(layers, s, actions).tobytes()
+    with pytest.raises(ValueError, match="a state of"):
+        inputs.q_values(layers, [0.0] * sizes[0])
+
+
+def test_one_state_scales_as_the_array_form() -> None:
+    config = SONQLConfig(
+        state_low=(-1.2, -0.07, 3.0), state_high=(0.6, 0.07, 11.5), action_low=-1.0,
+        action_high=1.0, n_actions=3,
+    )  # fmt: skip
+    rng = np.random.default_rng(10)
+    for _ in range(1000):
+        state = rng.uniform(-20.0, 20.0, 3) * rng.choice([1e-3, 1.0, 1e3])
+        got = np.array(config.scale_one_state(state.tolist()))
+        assert got.tobytes() == config.scale_state(state).tobytes()
+
+
+def test_widened_bounds_accept_what_within_accepts() -> None:
+    rng = np.random.default_rng(11)
+    lows, highs = (-1.2, -0.07, 0.0), (0.6, 0.07, 1e-9)
+    bounds = widened(lows, highs)
+    for lo, hi, wlo, whi in zip(lows, highs, *bounds, strict=True):
+        assert wlo == lo - RANGE_MARGIN * (hi - lo) and whi == hi + RANGE_MARGIN * (hi - lo)
+    for _ in range(2000):
+        values = [
+            rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo))
+            for lo, hi in zip(lows, highs, strict=True)
+        ]
+        assert inside(values, *bounds) == within(values, lows, highs)
+    assert not inside([float("nan"), 0.0, 0.0], *bounds)
+
+
+def test_nearest_action_is_argmin_with_its_ties() -> None:
+    rng = np.random.default_rng(12)
+    for n in (2, 3, 21, 101):
+        grid = np.linspace(-0.5, 0.5, n)
+        midpoints = (grid[:-1] + grid[1:]) / 2
+        for u in [*rng.uniform(-0.7, 0.7, 500), *grid, *midpoints, -0.5, 0.5]:
+            want = float(grid[int(np.argmin(np.abs(grid - u)))])
+            assert nearest(grid.tolist(), float(u)) == want
 
 
 def test_batched_forward_unchanged() -> None:

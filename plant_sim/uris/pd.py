@@ -45,7 +45,9 @@ class PdController:
         self._gains = gains or DEFAULT_GAINS
         self._state_cfg = cfg.state
         self._limits = {dof: cfg.setpoint_limit(dof) for dof in Dof}
-        self._grids = {dof: cfg.action_grid(dof, n_actions) for dof in Dof} if n_actions else None
+        self._grids = (
+            {dof: cfg.action_grid(dof, n_actions).tolist() for dof in Dof} if n_actions else None
+        )
 
     def act(self, dof: Dof, det: Detection) -> float:
         grid = None if self._grids is None else self._grids[dof]

@@ -14,6 +14,7 @@ needs no simulator.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,7 +48,15 @@ class Dof(StrEnum):
 
     @property
     def axis(self) -> int:
-        return 0 if self is Dof.X else 1
+        return AXIS[self]
+
+
+AXIS = {Dof.X: 0, Dof.YAW: 1}
+"""Each DOF's index in the per-DOF pairs (a dict look-up: the tick reads it often)."""
+DOF = {d.value: d for d in Dof}
+"""The DOFs by name (`Dof(name)` is a slower way to the same member)."""
+X, YAW = Dof.X.value, Dof.YAW.value
+"""The DOFs' names as plain strings, the keys of the readings' and set-points' maps."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,17 +148,18 @@ def state(
     Without it every lost sample is the same state whatever the vehicle does, so the learner
     cannot tell turning back towards the target from turning away.
     """
-    position = det.position[dof.axis]
-    velocity = det.velocity[dof.axis]
+    axis = AXIS[dof]
+    position = det.position[axis]
+    velocity = det.velocity[axis]
     if ego_velocity is not None and cfg.blind_velocity != "zero" and blind(det, dof, cfg):
         velocity = -cfg.ego_gain(dof) * ego_velocity
-    v = velocity / cfg.velocity_scale(dof)
+    v = velocity / (cfg.velocity_scale_x if axis == 0 else cfg.velocity_scale_yaw)
     return position, max(-1.0, min(1.0, v))
 
 
 def blind(det: Detection, dof: Dof, cfg: StateConfig) -> bool:
     """Whether the camera cannot measure this DOF's image motion: lost, or clipped at an edge."""
-    return not det.visible or abs(det.position[dof.axis]) >= cfg.saturation
+    return not det.visible or abs(det.position[AXIS[dof]]) >= cfg.saturation
 
 
 def reward(position: float, visible: bool, cfg: RewardConfig) -> float:
@@ -187,17 +197,28 @@ def pd_setpoint(
     gains: PdGains,
     cfg: StateConfig,
     limit: float,
-    grid: np.ndarray | None,
+    grid: Sequence[float] | None,
 ) -> float:
     """The PD reference on one DOF: kp·position + kd·velocity, clipped to ± `limit` and
-    rounded to the nearest of `grid`'s actions (None: not rounded). A lost target: no surge."""
+    rounded to the nearest of `grid`'s actions (ascending; None: not rounded). A lost
+    target: no surge."""
     if not det.visible and dof is Dof.X:
         return 0.0
     position, velocity = state(det, dof, cfg)
     u = max(-limit, min(limit, gains.kp * position + gains.kd * velocity))
-    if grid is None:
-        return u
-    return float(grid[int(np.argmin(np.abs(grid - u)))])
+    return u if grid is None else nearest(grid, u)
+
+
+def nearest(grid: Sequence[float], u: float) -> float:
+    """The value of the ascending `grid` closest to `u`, the lower one of a tie (what
+    `grid[np.argmin(np.abs(grid - u))]` gives, by bisection)."""
+    i = bisect.bisect_left(grid, u)
+    if i == 0:
+        return float(grid[0])
+    if i == len(grid):
+        return float(grid[-1])
+    below, above = grid[i - 1], grid[i]
+    return float(below if u - below <= above - u else above)
 
 
 class DofSettings(Strict):
@@ -311,9 +332,16 @@ class TargetFollowing(Behaviour):
             for d in Dof
         }
         self._grids = {
-            d: np.linspace(-s.dof(d).limit(d), s.dof(d).limit(d), s.dof(d).n_actions) for d in Dof
+            d: np.linspace(-s.dof(d).limit(d), s.dof(d).limit(d), s.dof(d).n_actions).tolist()
+            for d in Dof
         }
         self._gains = {d: PdGains(kp=s.dof(d).kp(d), kd=0.0) for d in Dof}
+        self._limits = {d: s.dof(d).limit(d) for d in Dof}
+        slack = 1.0 + RANGE_MARGIN
+        self._setpoint_bounds = {
+            name: slack * spec.action_high for name, spec in self._specs.items()
+        }
+        """Per DOF: the largest |applied set-point| a reading may report."""
         self.detection: Detection | None = None
         self.reading: SensorReading | None = None
         self._seen = False
@@ -341,16 +369,19 @@ class TargetFollowing(Behaviour):
         within [-1, 1] and image velocities within ±IMAGE_SPEED_BOUND, vehicle velocities
         within ±VEHICLE_SPEED_BOUND, applied set-points within their limits, a pose inside
         twice the tank (each with `RANGE_MARGIN` of slack)."""
-        if any(d.value not in reading.dofs for d in Dof):
+        measured = reading.dofs
+        if X not in measured or YAW not in measured:
             return "missing_dof"
         slack = 1.0 + RANGE_MARGIN
-        for m in reading.dofs.values():
+        for m in measured.values():
             if not (abs(m.position) <= slack and abs(m.velocity) <= IMAGE_SPEED_BOUND):
                 return "out_of_range"
-        if not all(abs(v) <= VEHICLE_SPEED_BOUND for v in reading.vehicle_velocity.values()):
-            return "out_of_range"
+        for v in reading.vehicle_velocity.values():
+            if not abs(v) <= VEHICLE_SPEED_BOUND:
+                return "out_of_range"
+        bounds = self._setpoint_bounds
         for name, v in reading.applied_setpoints.items():
-            if name in self._specs and not abs(v) <= slack * self._specs[name].action_high:
+            if name in bounds and not abs(v) <= bounds[name]:
                 return "out_of_range"
         pose, tank = reading.pose, self.settings.wall.tank_radius
         if pose is not None and not math.hypot(pose.x, pose.y) <= 2.0 * tank:
@@ -360,33 +391,32 @@ class TargetFollowing(Behaviour):
     def sense(self, reading: SensorReading, dofs: Sequence[str]) -> dict[str, Sensed]:
         """A DOF with `learn_lost` off learns no transition with the target unseen at either
         end; what the plant says it applied is what was executed."""
-        det = Detection(
-            visible=reading.target_visible,
-            position=(reading.dofs[Dof.X.value].position, reading.dofs[Dof.YAW.value].position),
-            velocity=(reading.dofs[Dof.X.value].velocity, reading.dofs[Dof.YAW.value].velocity),
+        x, yaw, visible = reading.dofs[X], reading.dofs[YAW], reading.target_visible
+        det = Detection(visible, (x.position, yaw.position), (x.velocity, yaw.velocity))
+        settings = self.settings
+        rewards = (
+            reward(x.position, visible, settings.reward),
+            reward(yaw.position, visible, settings.reward),
         )
+        seen_both = self._seen and visible
         out: dict[str, Sensed] = {}
-        rewards = {d: reward(det.position[d.axis], det.visible, self.settings.reward) for d in Dof}
         for name in dofs:
-            dof = Dof(name)
-            ego = reading.vehicle_velocity.get(dof.value)
-            own = rewards[dof]
-            joint = self.settings.dof(dof).joint_reward
+            dof = DOF[name]
+            own = settings.dof(dof)
             out[name] = Sensed(
-                state=state(det, dof, self.settings.state, ego),
-                reward=min(rewards.values()) if joint else own,
-                executed=reading.applied_setpoints.get(dof.value),
-                learn=self.settings.dof(dof).learn_lost or (self._seen and det.visible),
+                state=state(det, dof, settings.state, reading.vehicle_velocity.get(name)),
+                reward=min(rewards) if own.joint_reward else rewards[AXIS[dof]],
+                executed=reading.applied_setpoints.get(name),
+                learn=own.learn_lost or seen_both,
             )
-        self.detection, self.reading, self._seen = det, reading, det.visible
+        self.detection, self.reading, self._seen = det, reading, visible
         return out
 
     def reference(self, dof: str) -> float:
         assert self.detection is not None, "reference before sense"
-        d = Dof(dof)
-        limit = self.settings.dof(d).limit(d)
+        d = DOF[dof]
         return pd_setpoint(
-            self.detection, d, self._gains[d], self.settings.state, limit, self._grids[d]
+            self.detection, d, self._gains[d], self.settings.state, self._limits[d], self._grids[d]
         )
 
     def guard(self, setpoints: dict[str, float]) -> dict[str, str]:
@@ -395,14 +425,14 @@ class TargetFollowing(Behaviour):
     def _wall_guard(self, setpoints: dict[str, float]) -> dict[str, str]:
         """Near the tank wall and facing it, no forward surge; why, per DOF it overrode."""
         wall, pose = self.settings.wall, self.reading.pose if self.reading else None
-        if not wall.enabled or pose is None or setpoints[Dof.X] <= 0.0:
+        if not wall.enabled or pose is None or setpoints[X] <= 0.0:
             return {}
         r = math.hypot(pose.x, pose.y)
         facing_out = math.cos(pose.yaw - math.atan2(pose.y, pose.x)) > 0.0
         if r < wall.tank_radius - wall.margin or not facing_out:
             return {}
-        setpoints[Dof.X] = 0.0
-        return {Dof.X: "wall guard: stopped surging towards the tank wall"}
+        setpoints[X] = 0.0
+        return {X: "wall guard: stopped surging towards the tank wall"}
 
     def _lost_guard(self, setpoints: dict[str, float]) -> dict[str, str]:
         """Target lost: no surge and, with `search`, a full-rate turn towards the side it
@@ -413,20 +443,20 @@ class TargetFollowing(Behaviour):
             return {}
         if det.visible:
             edge = lost.off_centre
-            if edge is None or abs(det.position[Dof.YAW.axis]) < edge or setpoints[Dof.X] == 0:
+            if edge is None or abs(det.position[AXIS[Dof.YAW]]) < edge or setpoints[X] == 0:
                 return {}
-            setpoints[Dof.X] = 0.0
-            return {Dof.X: "target off to the side: stopped surging until yaw centres it"}
+            setpoints[X] = 0.0
+            return {X: "target off to the side: stopped surging until yaw centres it"}
         why: dict[str, str] = {}
-        if setpoints[Dof.X] != 0.0:
-            setpoints[Dof.X] = 0.0
-            why[Dof.X] = "target lost: stopped surging until it is seen again"
+        if setpoints[X] != 0.0:
+            setpoints[X] = 0.0
+            why[X] = "target lost: stopped surging until it is seen again"
         if lost.search:
-            limit = self.settings.dof(Dof.YAW).limit(Dof.YAW)
-            turn = math.copysign(limit, det.position[Dof.YAW.axis])
-            if setpoints[Dof.YAW] != turn:
-                setpoints[Dof.YAW] = turn
-                why[Dof.YAW] = "target lost: turning towards the side it was last seen on"
+            limit = self._limits[Dof.YAW]
+            turn = math.copysign(limit, det.position[AXIS[Dof.YAW]])
+            if setpoints[YAW] != turn:
+                setpoints[YAW] = turn
+                why[YAW] = "target lost: turning towards the side it was last seen on"
         return why
 
     def forget(self) -> None:

@@ -25,10 +25,24 @@ little (noise, a velocity estimated from clipped positions); further is a broken
 def within(values: Sequence[float], lows: Sequence[float], highs: Sequence[float]) -> bool:
     """Whether each value lies in its [low, high] widened by RANGE_MARGIN of the span on both
     sides (a NaN never does)."""
-    return all(
-        lo - RANGE_MARGIN * (hi - lo) <= x <= hi + RANGE_MARGIN * (hi - lo)
-        for x, lo, hi in zip(values, lows, highs, strict=False)
+    return inside(values, *widened(lows, highs))
+
+
+def widened(
+    lows: Sequence[float], highs: Sequence[float]
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Each [low, high] widened by RANGE_MARGIN of its span on both sides: the bounds `within`
+    checks, for a caller that checks many values against the same ranges (`inside`)."""
+    spans = [hi - lo for lo, hi in zip(lows, highs, strict=True)]
+    return (
+        tuple(lo - RANGE_MARGIN * w for lo, w in zip(lows, spans, strict=True)),
+        tuple(hi + RANGE_MARGIN * w for hi, w in zip(highs, spans, strict=True)),
     )
+
+
+def inside(values: Sequence[float], lows: Sequence[float], highs: Sequence[float]) -> bool:
+    """Whether each value lies in its [low, high] (a NaN never does)."""
+    return all(lo <= x <= hi for x, lo, hi in zip(values, lows, highs, strict=False))
 
 
 class LearningSettings(BaseModel):
@@ -214,6 +228,14 @@ class SONQLConfig(LearningSettings):
     def scale_state(self, state: NDArray[np.floating]) -> NDArray[np.float64]:
         lo, hi = np.asarray(self.state_low), np.asarray(self.state_high)
         return _to_unit(np.asarray(state, dtype=np.float64), lo, hi)
+
+    def scale_one_state(self, state: Sequence[float]) -> list[float]:
+        """`scale_state` of one state in Python floats, the same arithmetic: a control tick
+        scales one state, and numpy's calls cost more than the sums."""
+        return [
+            2.0 * (x - lo) / (hi - lo) - 1.0
+            for x, lo, hi in zip(state, self.state_low, self.state_high, strict=True)
+        ]
 
     def scale_action(self, action: NDArray[np.floating] | float) -> NDArray[np.float64]:
         return _to_unit(np.asarray(action, dtype=np.float64), self.action_low, self.action_high)

@@ -9,6 +9,7 @@ torch (≈ 0.3 GB and seconds of start-up). Training runs on the torch forms in 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,6 +75,26 @@ def q_values(
         flat = x.reshape(x.shape[0], -1, x.shape[-1])
         return forward_numpy(layers, flat).reshape(x.shape[:-1])
     return forward_numpy(layers, x)
+
+
+class ActionInputs:
+    """`network_inputs` of one state at a time for a fixed action set, in one buffer whose
+    action column is written once: `q_values` for a single network, the same float32 results,
+    without a tick's allocations and copies."""
+
+    def __init__(self, scaled_actions: NDArray[np.floating], state_dim: int) -> None:
+        self._x = np.empty((np.size(scaled_actions), state_dim + 1), np.float32)
+        self._x[:, -1] = scaled_actions
+        self._state_dim = state_dim
+
+    def q_values(self, layers: Layers, scaled_state: Sequence[float]) -> NDArray[np.float32]:
+        """Q(s, a) for every action (A,) of one network (2-D weights)."""
+        if len(scaled_state) != self._state_dim:
+            raise ValueError(f"a state of {self._state_dim} values, got {len(scaled_state)}")
+        x = self._x
+        for i, value in enumerate(scaled_state):
+            x[:, i] = value  # rounded to float32 as `network_inputs`' cast rounds it
+        return forward_numpy(layers, x)
 
 
 def select(layers: Layers, index: int) -> Layers:
