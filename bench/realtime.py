@@ -2,8 +2,10 @@
 
 Runs `sonqld demo` (plant, free-running learner saturating a core, daemon at SCHED_FIFO where
 allowed) while a CPU hog spins on every other core, then prints the daemon's tick lateness,
-reading-to-command latency and weights publish-to-use delay (p50/p99/max) and the learner's
-sweeps/s, and writes them to OUT/realtime.json.
+reading-to-command latency, the plant's round trip (a reading's put to the command answering it,
+on the plant's clock: both hops over Zenoh and the daemon's hand-over included), weights
+publish-to-use delay (p50/p99/max) and the learner's sweeps/s, and writes them to
+OUT/realtime.json.
 
 Beside it, the machine's own floor: a probe process at a SCHED_FIFO priority above the
 daemon's that only sleeps to each period's deadline and records how late it wakes, and the
@@ -131,8 +133,9 @@ def main() -> None:
     print(
         f"{result['ticks']} ticks, period {period_ms:.1f} ms, {args.hogs} hog(s), {rt['realtime']}"
     )
-    names = ("tick_lateness", "reading_to_command", "weights_publish_to_use")
-    rows = {name: rt[name] for name in names} | {"wake probe (the floor)": result["wake_probe"]}
+    names = ("tick_lateness", "reading_to_command", "plant_round_trip", "weights_publish_to_use")
+    rows = {name: rt[name] for name in names if name in rt}
+    rows["wake probe (the floor)"] = result["wake_probe"]
     for name, f in rows.items():
         cells = "  ".join(f"{p} {f[p + '_ms']:.3f} ms" for p in ("p50", "p99", "max"))
         print(f"{name:24s} {cells}")

@@ -8,6 +8,7 @@ import asyncio
 import logging
 import sys
 from collections.abc import Callable, Coroutine
+from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
@@ -46,6 +47,13 @@ def _realtime(p: argparse.ArgumentParser) -> None:
         default=0.0,
         metavar="S",
         help="scaled time: spin the last S wall s before each sample (precise readings)",
+    )
+    p.add_argument(
+        "--metrics",
+        type=Path,
+        metavar="FILE",
+        help="at exit, write the round trips (s) from each reading's put to the command "
+        "answering it here, per robot: the controller's latency as the plant sees it",
     )
 
 
@@ -123,6 +131,7 @@ def _serve(
         "seed": args.seed,
         "realtime_priority": args.realtime_priority,
         "spin": args.spin,
+        "metrics": args.metrics,
     }
     try:
         asyncio.run(node(zenoh_config(args.zenoh_config, args.listen, args.connect), clock))

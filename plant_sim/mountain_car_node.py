@@ -23,12 +23,14 @@ import logging
 import signal
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from plant_sim import mountain_car as mc
 from plant_sim import run_at_fifo
+from plant_sim.round_trip import RoundTrips, dump
 from schemas import (
     Action,
     BehaviourTopic,
@@ -119,8 +121,11 @@ async def serve(
     seed: int | None = None,
     realtime_priority: int | None = None,
     spin: float = 0.0,
+    metrics: Path | None = None,
 ) -> int:
-    """Run the node until SIGTERM/SIGINT; returns the number of actions rejected.
+    """Run the node until SIGTERM/SIGINT; returns the number of actions rejected. With
+    `metrics`, the round trips from each observation's put to the action that answers it go
+    there at exit (`plant_sim.round_trip`).
 
     `realtime_priority` (SCHED_FIFO, where allowed) and `spin` (scaled time: busy-wait the
     last `spin` wall s before each step) keep the steps on time, as a plant's own clock is.
@@ -134,10 +139,12 @@ async def serve(
     action_key = behaviour_key(robot, behavior, BehaviourTopic.ACTION)
 
     commander = Follower(need_token=False, silence=COMMAND_SILENCE_S)
+    trips = RoundTrips()
 
     def on_sample(sample: zenoh.Sample) -> None:
         """Zenoh's thread: only the followed daemon's valid actions reach the loop."""
-        if not commander.admit(source_of(sample), time.monotonic())[0]:
+        arrival = time.monotonic()
+        if not commander.admit(source_of(sample), arrival)[0]:
             rejections.add(f"{action_key}:foreign_source")
             return
         try:
@@ -145,6 +152,7 @@ async def serve(
         except DecodeError as exc:
             rejections.add(f"{action_key}:{exc.reason}", exc.detail)
             return
+        trips.answered(action.stamp, arrival)
         with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
             loop.call_soon_threadsafe(actions.put_nowait, action)
 
@@ -164,7 +172,9 @@ async def serve(
         notify(ready=True, status=f"mountain car {robot} up ({mode})")
 
         def publish(observation: Observation) -> None:
-            out.put(encode(observation))
+            payload = encode(observation)
+            trips.sent(observation.stamp)
+            out.put(payload)
 
         obs = plant.reset(seed)
         publish(obs)
@@ -179,6 +189,8 @@ async def serve(
         log.info("mountain car %s down after %d episodes", robot, len(plant.episodes))
     finally:
         session.close()
+        if metrics is not None:
+            dump(metrics, {robot: trips})
     return sum(rejections.counts.values())
 
 

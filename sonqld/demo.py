@@ -19,6 +19,7 @@ lock-step two runs of a seed write the same summary, but for its `run` (the mach
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
 import math
@@ -54,12 +55,15 @@ from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, ConfigError, ZenohConfig, load
 from sonqld.control import check_weights
 from sonqld.core import Layers, SONQLConfig
+from sonqld.daemon import percentiles
 from sonqld.fleet import learner_config, robot_config, robot_names, robot_seed
 
 EVAL_SAMPLES = 400
 EVAL_EPISODES = 10_000
 """Fresh random starts the mountain car's greedy policy is scored on."""
 STOP_WAIT_S = 10.0
+PLANT_METRICS = "plant-metrics.json"
+"""The plant's round trips, reading put to command in (`plant_sim.round_trip`)."""
 FINAL_WEIGHTS_S = 10.0
 """Wall s to wait, after the last tick, for the weights trained on its sample."""
 
@@ -318,7 +322,12 @@ def run_demo(args: argparse.Namespace) -> int:
             daemons[r] = _spawn(stack, argv, _named(out, "daemon", r, robots, ".log"))
         needed = {(robots[0], "learner")} | {(r, "daemon") for r in robots}
         _wait(lambda: needed <= progress.alive, 60.0 * len(robots), "learner and daemons")
-        plant = _spawn(stack, plant_argv(args, cfg, robots, endpoint), out / "plant.log")
+        plant_metrics = out / PLANT_METRICS
+        plant = _spawn(
+            stack,
+            [*plant_argv(args, cfg, robots, endpoint), "--metrics", str(plant_metrics)],
+            out / "plant.log",
+        )
         started = time.monotonic()
         sim_end = ticks * cfg.sample_time
         wall = sim_end if args.lock_step is not None else sim_end / args.time_scale
@@ -352,6 +361,9 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"no weights trained on the last sample of {missing}", file=sys.stderr)
         for d in daemons.values():
             d.wait(STOP_WAIT_S)
+        plant.send_signal(signal.SIGTERM)  # it writes its round trips as it stops
+        with contextlib.suppress(subprocess.TimeoutExpired):  # then killed on the way out
+            plant.wait(STOP_WAIT_S)
     summary = summarise(cfg, args, robots, progress, out, elapsed)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     for robot, r in summary["robots"].items():  # type: ignore[attr-defined]
@@ -415,9 +427,13 @@ def summarise(
             "db_size": {dof: w.db_size for dof, w in final.items()},
         }
     realtime = {}
+    plant = out / PLANT_METRICS
+    trips = json.loads(plant.read_text())["round_trip"] if plant.exists() else {}
     for robot in robots:
         metrics = _named(out, "metrics", robot, robots, ".json")
         realtime[robot] = json.loads(metrics.read_text())["summary"] if metrics.exists() else {}
+        if robot in trips:
+            realtime[robot]["plant_round_trip"] = percentiles(trips[robot])
     return {
         "plant": args.plant,
         "dof": args.dof if args.plant == "uris" else learnt[0],

@@ -108,6 +108,9 @@ def test_three_processes_learn_in_lock_step_exactly_as_the_reference(tmp_path: P
     starts = metrics["tick_start"]
     assert len(starts) == len(metrics["lateness"]) == rt["tick_lateness"]["n"]
     assert all(a < b for a, b in pairwise(starts))
+    # The plant times each reading to its command: the daemon's latency and both hops.
+    trip = rt["plant_round_trip"]
+    assert trip["n"] >= 99 and trip["p50_ms"] > rt["reading_to_command"]["p50_ms"]
 
 
 def test_lock_step_does_not_wait_for_a_dof_that_skipped_its_sample(tmp_path: Path) -> None:

@@ -197,3 +197,23 @@ def test_plant_can_connect_to_a_listening_peer(plant: Plant) -> None:
     code, took, err = plant.stop()
     assert code == 0, err
     assert took < 1.0
+
+
+def test_round_trips_time_each_reading_once_by_its_first_answer(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from plant_sim import round_trip
+
+    now = [10.0]
+    monkeypatch.setattr(round_trip.time, "monotonic", lambda: now[0])
+    trips = round_trip.RoundTrips()
+    trips.sent(0.3)
+    trips.answered(0.3, 10.002)
+    trips.answered(0.3, 10.004)  # a second command for the same reading is not a round trip
+    trips.answered(0.6, 10.005)  # nor one for a reading never sent
+    assert list(trips.seconds) == [pytest.approx(0.002)]
+    for k in range(round_trip.KEEP_STAMPS + 1):
+        trips.sent(float(k))
+    trips.answered(0.0, 11.0)  # forgotten: older than the newest KEEP_STAMPS unanswered
+    trips.answered(float(round_trip.KEEP_STAMPS), 10.5)
+    assert list(trips.seconds) == [pytest.approx(0.002), pytest.approx(0.5)]

@@ -30,10 +30,12 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
 from plant_sim import run_at_fifo
+from plant_sim.round_trip import RoundTrips, dump
 from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.sim import Observation, UrisSim
 from schemas import (
@@ -246,8 +248,13 @@ class _RobotNode:
         sensors = detected_publisher(session, plant_key(robot, PlantTopic.SENSORS))
         truth = session.declare_publisher(plant_key(robot, PlantTopic.GROUND_TRUTH))
 
+        self.trips = RoundTrips()
+
         def publish(obs: Observation) -> None:
-            sensors.put(encode(sensor_reading(obs)))
+            reading = sensor_reading(obs)
+            payload = encode(reading)
+            self.trips.sent(reading.stamp)
+            sensors.put(payload)
             truth.put(encode(ground_truth(obs, cfg)))
             ping(rejections.summary(200))  # fed from the sample loop: a stall gets restarted
 
@@ -261,7 +268,8 @@ class _RobotNode:
         def on_sample(sample: zenoh.Sample) -> None:
             """Zenoh's thread: only the followed daemon's valid commands reach the loop, so a
             flood costs the loop nothing."""
-            if not commander.admit(source_of(sample), time.monotonic())[0]:
+            arrival = time.monotonic()
+            if not commander.admit(source_of(sample), arrival)[0]:
                 reject("foreign_source")
                 return
             try:
@@ -269,6 +277,7 @@ class _RobotNode:
             except DecodeError as exc:
                 reject(exc.reason, exc.detail)
                 return
+            self.trips.answered(cmd.stamp, arrival)
             with contextlib.suppress(RuntimeError):  # the loop has closed: shutting down
                 loop.call_soon_threadsafe(self.runner.submit, cmd)
 
@@ -292,10 +301,12 @@ async def serve(
     seed: int | None = None,
     realtime_priority: int | None = None,
     spin: float = 0.0,
+    metrics: Path | None = None,
 ) -> Counter[str]:
     """Run the plant of one robot, or of several (a fleet: each in its own tank, robot i
     seeded `robot_seed(seed, i)`, one session and one clock), until SIGTERM/SIGINT; returns
-    the rejected commands by reason."""
+    the rejected commands by reason. With `metrics`, the round trips from each reading's put
+    to the command that answers it go there at exit (`plant_sim.round_trip`)."""
     names = [robots] if isinstance(robots, str) else list(robots)
     for name in names:
         validate_name(name, "robot")
@@ -342,4 +353,6 @@ async def serve(
         for n in nodes:
             n.close()
         session.close()
+        if metrics is not None:
+            dump(metrics, {n.robot: n.trips for n in nodes})
     return rejected
