@@ -84,6 +84,13 @@ def main() -> None:
     ap.add_argument("--time-scale", type=float, default=20.0)
     ap.add_argument("--hogs", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument(
+        "--override",
+        type=json.loads,
+        default={},
+        help='JSON merged over the config\'s top-level tables, e.g. \'{"daemon": {"realtime": '
+        '{"poll": false}}}\' (as `sonqld.appconfig.load` merges)',
+    )
     args = ap.parse_args()
     minutes = args.ticks * PERIOD_S / 60.0
     period_ms = PERIOD_S / args.time_scale * 1e3
@@ -95,7 +102,8 @@ def main() -> None:
     before = cpu_times()
     try:
         config = args.out / "bench-config.json"  # the learner free-running, saturating a core
-        free = load(CONFIG_DIR / "uris-yaw.toml", {"learner": {"sweeps_per_sample": None}})
+        overrides = {"learner": {"sweeps_per_sample": None}} | args.override
+        free = load(CONFIG_DIR / "uris-yaw.toml", overrides)
         config.write_text(free.model_dump_json())
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
         argv += ["--config", str(config)]
@@ -117,6 +125,7 @@ def main() -> None:
     wakes = json.loads(probe_file.read_text())
     result = {
         "ticks": rt["tick_lateness"]["n"],
+        "override": args.override,
         "time_scale": args.time_scale,
         "period_ms": period_ms,
         "hogs": args.hogs,
