@@ -88,8 +88,8 @@ def main() -> None:
         "--override",
         type=json.loads,
         default={},
-        help='JSON merged over the config\'s top-level tables, e.g. \'{"daemon": {"realtime": '
-        '{"poll": false}}}\' (as `sonqld.appconfig.load` merges)',
+        help="JSON merged over the config's top-level tables as `sonqld.appconfig.load` merges "
+        '(a nested table replaces the file\'s), e.g. \'{"daemon": {"stale_after": 3}}\'',
     )
     args = ap.parse_args()
     minutes = args.ticks * PERIOD_S / 60.0

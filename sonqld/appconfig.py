@@ -70,12 +70,6 @@ class RealtimeConfig(Strict):
         description="wall s past a reading's expected arrival that its tick still waits for it "
         "(at most half a period with `spin`); a later reading is used by the next tick",
     )
-    poll: bool = Field(
-        True,
-        description="the tick waits by polling a ring buffer Zenoh fills, not by sleeping on an "
-        "event its callback sets: no thread to wake and no GIL hand-over on a reading's path "
-        "(≈ 0.1 ms), for a core kept busy through each wait (`spin` plus the reading's delay)",
-    )
 
 
 class DaemonConfig(Strict):

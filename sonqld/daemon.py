@@ -34,7 +34,6 @@ import logging
 import math
 import os
 import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -73,10 +72,6 @@ from sonqld.sdnotify import notify, watchdog_interval
 log = logging.getLogger("sonqld.daemon")
 
 _POLICIES = {"fifo": "SCHED_FIFO", "rr": "SCHED_RR"}
-POLL_SWITCH_S = 50e-6
-"""With `realtime.poll`, the interpreter's switch interval (default 5 ms): the polling tick
-holds the GIL, and a callback of Zenoh's (weights, admin, a reading the poll did not take)
-must get it within this, not 5 ms later, or it would hold up the rest of Zenoh's thread."""
 _MCL_CURRENT_FUTURE = 3
 
 
@@ -257,11 +252,6 @@ class Daemon:
         self._declared.append(
             session.declare_subscriber(readings, self._reading_callback(readings, behaviour))
         )
-        if isinstance(self.driver, ClockedDriver) and cfg.daemon.realtime.poll:
-            ring = session.declare_subscriber(readings, zenoh.handlers.RingChannel(1))
-            self._declared.append(ring)
-            self.driver.poll = self._reading_poll(readings, behaviour, ring)
-            sys.setswitchinterval(POLL_SWITCH_S)
         for d, s in self.streams.items():
             key = stream_key(s, StreamTopic.WEIGHTS)
             self._declared.append(watch(session, key, feed(self.learners[d])))
@@ -298,31 +288,6 @@ class Daemon:
             self.driver.arrived(reading, arrival, source)
 
         return callback
-
-    def _reading_poll(
-        self, key: str, behaviour: Behaviour, ring: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]
-    ) -> Callable[[], tuple[Any, float, str] | None]:
-        reading_type = behaviour.reading_type
-
-        def poll() -> tuple[Any, float, str] | None:
-            """The loop's thread, in a tick's wait: the newest reading from the ring that
-            Zenoh fills without the GIL (no callback to schedule, no thread to wake), if it
-            is the followed plant's and valid. Everything else is left to the callback, which
-            sees every reading too, counts what it refuses and drops what this took."""
-            sample = ring.try_recv()
-            if sample is None:
-                return None
-            arrival = time.monotonic()
-            source = source_of(sample)
-            if source != self.plant.followed or not self.plant.admit(source, arrival)[0]:
-                return None
-            try:
-                reading = decode(key, sample.payload.to_bytes(), reading_type)
-            except DecodeError:
-                return None
-            return reading, arrival, source
-
-        return poll
 
     def _weights_callback(self, dof: str) -> Callable[[zenoh.Sample], None]:
         key = stream_key(self.streams[dof], StreamTopic.WEIGHTS)
@@ -535,13 +500,10 @@ class ClockedDriver:
     """Real and scaled time: one tick per period on the daemon's clock (`sonqld.clock`).
 
     The loop sleeps (`loop.call_at`) until `spin` before the expected arrival, so Zenoh's
-    callbacks are served meanwhile, then waits until the reading is there, at most `wait` past
-    its expected arrival. With `realtime.poll` it spins on `poll`, which takes the reading
-    from a ring buffer Zenoh fills on its own thread; otherwise it blocks on an event (the GIL
-    released) that the reading's callback sets. The callback sees every reading either way: it
-    decodes them on Zenoh's thread into a latest-value slot, the first reading and those
-    outside a wait among them, and counts what it refuses. The tick senses the newest reading,
-    acts and commands, then publishes the samples;
+    callbacks are served meanwhile, then blocks on an event (the GIL released, so Zenoh's
+    thread can decode) until the reading is there, at most `wait` past its expected arrival.
+    A reading is decoded on Zenoh's thread into a latest-value slot (no hand-over per
+    reading); the tick senses the newest one, acts and commands, then publishes the samples;
     the telemetry follows once the tick (and its next timer) is done. A tick with no new
     reading does nothing; `stale_after` sample times without one is stale. A reading outside
     any tick's wait gets a tick of its own at once.
@@ -559,19 +521,9 @@ class ClockedDriver:
         self._waiting = False
         """A tick is waiting for its reading (read by Zenoh's thread)."""
         self._timer: asyncio.TimerHandle | None = None
-        self.poll: Callable[[], tuple[Any, float, str] | None] | None = None
-        """With `realtime.poll`: the tick's wait spins on this (`Daemon._reading_poll`)."""
-
-    def _repeats(self, reading: Any, source: str) -> bool:
-        """Whether `reading` is the newest one already (the poll and the callback both see
-        every reading: the first to take it wins)."""
-        latest = self._latest
-        return latest is not None and latest[2] == source and latest[0].seq == reading.seq
 
     def arrived(self, reading: Any, arrival: float, source: str) -> None:
         """Zenoh's thread: the newest reading."""
-        if self._repeats(reading, source):
-            return
         self._latest = (reading, arrival, source)  # one reference swap: atomic
         self._arrived.set()
         if not self.clock.started:
@@ -596,15 +548,6 @@ class ClockedDriver:
         limit = self.clock.limit(expected)
         self._waiting = True
         while (latest := self._latest) is None or latest is self._used:
-            if self.poll is not None:
-                polled = self.poll()
-                if polled is not None and not self._repeats(polled[0], polled[2]):
-                    self._latest = polled
-                elif time.monotonic() < limit:
-                    os.sched_yield()  # (GIL released) Zenoh's threads on this core run
-                else:
-                    break
-                continue
             remaining = limit - time.monotonic()
             if remaining <= 0:
                 break
