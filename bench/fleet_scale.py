@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -49,7 +50,7 @@ from schemas import (
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, ZenohConfig, load
 from sonqld.daemon import stream_spec
-from sonqld.demo import free_port
+from sonqld.demo import CHECKOUT, free_port
 
 SAMPLE_TIME = 0.3
 TARGETS = {"lateness_p99_ms": 1.0, "lateness_max_ms": 7.5, "reading_to_command_p99_ms": 2.0}
@@ -142,9 +143,10 @@ def learner_step(
             p.put(spec)
         log = stack.enter_context((tmp / f"learner-{n}.log").open("wb"))
         learner = subprocess.Popen(
-            [sys.executable, "-m", "sonqld.cli", "learn", "--config", str(config)],
+            [sys.executable, "-m", "sonqld.cli", "learn", "--config", str(config.resolve())],
             stdout=log,
             stderr=subprocess.STDOUT,
+            cwd=CHECKOUT,
         )
         stack.callback(learner.kill)
         proc = psutil.Process(learner.pid)
@@ -248,8 +250,8 @@ def daemons_step(n: int, minutes: float, out: Path) -> dict[str, Any]:
     run = out / f"daemons-{n}"
     argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
     argv += ["--robots", str(n), "--time-scale", "1", "--sim-minutes", str(minutes)]
-    argv += ["--out", str(run)]
-    demo = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    argv += ["--out", str(run.resolve())]
+    demo = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=CHECKOUT)
     rss: list[float] = []
     while demo.poll() is None:
         time.sleep(5.0)
@@ -265,10 +267,12 @@ def daemons_step(n: int, minutes: float, out: Path) -> dict[str, Any]:
         "lateness_max_ms": max(r["tick_lateness"]["max_ms"] for r in rt.values()),
         "reading_to_command_p99_ms": max(r["reading_to_command"]["p99_ms"] for r in rt.values()),
     }
+    trips = [r["plant_round_trip"] for r in rt.values() if "plant_round_trip" in r]
+    plant = {f"plant_round_trip_{p}_ms": max(t[f"{p}_ms"] for t in trips) for p in ("p50", "p99")}
     return {
         "daemons": n,
         "within_targets": all(worst[k] <= v for k, v in TARGETS.items()),
-        "worst_robot": worst,
+        "worst_robot": worst | (plant if trips else {}),
         "stale_ticks": sum(r["stale_ticks"] for r in rt.values()),
         "ticks_per_robot": min(r["tick_lateness"]["n"] for r in rt.values()),
         "daemon_rss_mb": statistics.median(rss) if rss else None,
@@ -286,7 +290,8 @@ def run_daemons(args: argparse.Namespace) -> dict[str, Any]:
         print(
             f"{n:3d} daemons: within targets {step['within_targets']!s:5}  worst lateness p99 "
             f"{w['lateness_p99_ms']:.3f} ms, max {w['lateness_max_ms']:.2f} ms, reading→command "
-            f"p99 {w['reading_to_command_p99_ms']:.2f} ms  stale {step['stale_ticks']}  "
+            f"p99 {w['reading_to_command_p99_ms']:.2f} ms, plant round trip p99 "
+            f"{w.get('plant_round_trip_p99_ms', math.nan):.2f} ms  stale {step['stale_ticks']}  "
             f"daemon RSS {step['daemon_rss_mb']} MB  ({step['realtime']})",
             flush=True,
         )

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from sonqld.appconfig import CONFIG_DIR, load
 from sonqld.daemon import percentiles
+from sonqld.demo import CHECKOUT
 
 PERIOD_S = 0.3
 PROBE_PRIORITY = 50
@@ -106,9 +107,9 @@ def main() -> None:
         free = load(CONFIG_DIR / "uris-yaw.toml", overrides)
         config.write_text(free.model_dump_json())
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
-        argv += ["--config", str(config)]
+        argv += ["--config", str(config.resolve())]
         argv += ["--time-scale", str(args.time_scale), "--sim-minutes", f"{minutes:.4f}"]
-        demo = subprocess.Popen([*argv, "--out", str(args.out)])
+        demo = subprocess.Popen([*argv, "--out", str(args.out.resolve())], cwd=CHECKOUT)
         probe.start()
         if demo.wait() != 0:
             raise SystemExit(f"sonqld demo failed ({demo.returncode}): see {args.out}")

@@ -62,6 +62,10 @@ EVAL_SAMPLES = 400
 EVAL_EPISODES = 10_000
 """Fresh random starts the mountain car's greedy policy is scored on."""
 STOP_WAIT_S = 10.0
+CHECKOUT = Path(__file__).resolve().parents[1]
+"""The tree this sonqld is imported from. A benchmark that starts `sonqld demo` starts it here:
+`python -m` puts the working directory first on the path, before PYTHONPATH, so a run with
+PYTHONPATH set to another tree would otherwise start this directory's processes."""
 PLANT_METRICS = "plant-metrics.json"
 """The plant's round trips, reading put to command in (`plant_sim.round_trip`)."""
 FINAL_WEIGHTS_S = 10.0
