@@ -14,8 +14,9 @@ from __future__ import annotations
 import json
 import multiprocessing
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from itertools import chain
 from multiprocessing.sharedctypes import Synchronized
@@ -241,9 +242,31 @@ def _count(k: int) -> None:
         _progress_counter.value += k
 
 
-def _train_chunk(args: tuple[SONQLConfig, int, int, int, int]) -> SonqlRun:
-    config, n_trials, iterations, seed, eval_every = args
-    return train_sonql(config, n_trials, iterations, seed, eval_every, progress=_count)
+def _train_chunk(args: tuple[SONQLConfig, int, int, int, int, int]) -> SonqlRun:
+    config, n_trials, iterations, seed, eval_every, fresh = args
+    return train_sonql(
+        config, n_trials, iterations, seed, eval_every, progress=_count, fresh_episodes=fresh
+    )
+
+
+@dataclass
+class Workers:
+    """Worker processes (spawned, one thread each) with the progress counter they share: a
+    benchmark starts them once for all its phases, since each imports torch and numba
+    (≈ 1.5 s of CPU a worker)."""
+
+    pool: ProcessPoolExecutor
+    counter: Synchronized[int]
+
+
+@contextmanager
+def start_workers(n: int) -> Iterator[Workers]:
+    context = multiprocessing.get_context("spawn")
+    counter = context.Value("q", 0)
+    with ProcessPoolExecutor(
+        max_workers=n, mp_context=context, initializer=_init_worker, initargs=(counter,)
+    ) as pool:
+        yield Workers(pool, counter)
 
 
 def train_sonql_parallel(
@@ -252,30 +275,33 @@ def train_sonql_parallel(
     iterations: int,
     seed: int,
     eval_every: int,
-    workers: int = 2,
+    workers: int | Workers = 2,
     progress: Progress | None = None,
+    fresh_episodes: int = 100_000,
 ) -> SonqlRun:
-    """`train_sonql` over chunks of trials in `workers` processes (one per core)."""
+    """`train_sonql` over chunks of trials in worker processes: `workers` of them started for
+    this call (one per core), or those given."""
     start = time.perf_counter()
     sizes = chunk_sizes(n_trials)
-    tasks = [(config, n, iterations, seed + 7919 * i, eval_every) for i, n in enumerate(sizes)]
-    context = multiprocessing.get_context("spawn")
-    counter = context.Value("q", 0)
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(tasks)),
-        mp_context=context,
-        initializer=_init_worker,
-        initargs=(counter,),
-    ) as pool:
-        futures = [pool.submit(_train_chunk, task) for task in tasks]
-        reported = 0
-        while not all(f.done() for f in futures):
-            wait(futures, timeout=0.5)
-            if progress is not None:
-                done = counter.value // len(tasks)
-                progress(done - reported)
-                reported = done
-        runs = [f.result() for f in futures]
+    tasks = [
+        (config, n, iterations, seed + 7919 * i, eval_every, fresh_episodes)
+        for i, n in enumerate(sizes)
+    ]
+    if isinstance(workers, int):
+        with start_workers(min(workers, len(tasks))) as own:
+            return train_sonql_parallel(
+                config, n_trials, iterations, seed, eval_every, own, progress, fresh_episodes
+            )
+    workers.counter.value = 0
+    futures = [workers.pool.submit(_train_chunk, task) for task in tasks]
+    reported = 0
+    while not all(f.done() for f in futures):
+        wait(futures, timeout=0.5)
+        if progress is not None:
+            done = workers.counter.value // len(tasks)
+            progress(done - reported)
+            reported = done
+    runs = [f.result() for f in futures]
     merged = SonqlRun(density=config.density, iterations=runs[0].iterations)
     weights = np.asarray(sizes, float) / n_trials
     merged.updates = (np.asarray([r.updates for r in runs]).T @ weights).tolist()
@@ -355,6 +381,7 @@ __all__ = [
     "config_dict",
     "fixed_policy_lengths",
     "save_weights",
+    "start_workers",
     "train_sonql",
     "train_sonql_parallel",
     "write_results",

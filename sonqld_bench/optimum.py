@@ -451,11 +451,13 @@ def compute_optimum(
     lb_cells: int = LB_CELLS,
     tol: float = SWEEP_TOL,
     large_starts: int = 100_000,
+    every_grid: bool = True,
 ) -> OptimumResult:
     """Bracket the task's optimum: the refined grid policy's average and the rigorous bound.
 
     `large_starts` sizes the second evaluation (the `*_100k` fields, None when 0): tests and
-    the quick benchmark shrink or skip it.
+    the quick benchmark shrink or skip it. `every_grid` False scores only the finest grid's
+    policy (`convergence` then has that one entry): the quick benchmark's.
     """
     start = time.perf_counter()
     cpu = time.process_time()
@@ -463,7 +465,7 @@ def compute_optimum(
     convergence: list[tuple[int, float]] = []
     lengths = np.zeros(0, np.int64)
     tables = value_cascade(sizes, tol)
-    for n, values in zip(sizes, tables, strict=True):
+    for n, values in list(zip(sizes, tables, strict=True))[0 if every_grid else -1 :]:
         lengths = evaluation.episode_lengths(optimum_policy(values, lookahead), p10, v10)
         convergence.append((n, float(lengths.mean())))
     values = tables[-1]

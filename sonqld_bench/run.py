@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections.abc import Callable
+from concurrent.futures import Future, as_completed
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,13 @@ QUICK_ITERATIONS = 12_000
 12,000, 51.6 at 20,000 on 500-episode evaluations, docs/results-data/mountain-car.json)."""
 QUICK_GRID_SIZES = GRID_SIZES[:-1]
 """The quick run's optimum stops at the 801² grid (its 10k-start average equals the 1601²
-one's to three decimals, 48.880) and skips the 100k-start evaluation: 19 s instead of 50."""
+one's to three decimals, 48.880), scores only that grid's policy and skips the 100k-start
+evaluation: 5 s instead of 50."""
+FRESH_EPISODES = 100_000
+"""Fresh starts per trial for the headline scores (`mountain_car.train_sonql`'s default)."""
+QUICK_FRESH_EPISODES = 10_000
+"""The quick run scores each final policy on this many fresh starts: still an unbiased
+estimate, whose per-trial standard error (≈ 0.04) is small beside the spread over trials."""
 
 
 def run_mountain_car(
@@ -60,13 +66,15 @@ def run_mountain_car(
     plan = {"sonql_d470": iterations}
     for name in ablation:
         plan[f"sonql_{name}"] = D1_ITERATIONS if name == "d1" else UPDATE_BUDGET // int(name[1:])
-    with Progress(
+    columns = (
         TextColumn("{task.description:<14}"),
         BarColumn(),
         TextColumn("{task.completed}/{task.total}"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
-    ) as progress:
+    )
+    # the workers start once for every phase: each imports torch and numba
+    with Progress(*columns) as progress, bench.start_workers(workers) as pool:
         for i, (name, its) in enumerate(plan.items()):
             task = progress.add_task(name, total=its)
             cfg = config.model_copy(update={"density": bench.DATABASE_DENSITIES[name[6:]]})
@@ -76,8 +84,9 @@ def run_mountain_car(
                 iterations=its,
                 seed=seed + 1000 * i,
                 eval_every=max(its // (10 if quick else 20), 1),
-                workers=workers,
+                workers=pool,
                 progress=partial(progress.advance, task),
+                fresh_episodes=QUICK_FRESH_EPISODES if quick else FRESH_EPISODES,
             )
             summary = run.summary()
             summary["weights"] = bench.save_weights(run, out / "weights", name)
@@ -85,18 +94,21 @@ def run_mountain_car(
         # Both are single-threaded: side by side on the two cores.
         q_task = progress.add_task("qlearning", total=q_trials)
         o_task = progress.add_task("optimum", total=1)
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            optimum_future = pool.submit(
-                compute_optimum,
-                sizes=QUICK_GRID_SIZES if quick else GRID_SIZES,
-                large_starts=0 if quick else 100_000,
-            )
-            q_futures: list[Future[Any]] = [
-                pool.submit(run_qlearning, seed + t) for t in range(q_trials)
-            ]
-            for future in as_completed([optimum_future, *q_futures]):
-                progress.advance(o_task if future is optimum_future else q_task)
+        optimum_future = pool.pool.submit(
+            compute_optimum,
+            sizes=QUICK_GRID_SIZES if quick else GRID_SIZES,
+            large_starts=0 if quick else 100_000,
+            every_grid=not quick,
+        )
+        q_futures: list[Future[Any]] = [
+            pool.pool.submit(run_qlearning, seed + t) for t in range(q_trials)
+        ]
+        fixed_futures = {
+            name: pool.pool.submit(_fixed_policy, policy, min(trials, 10), seed)
+            for name, policy in (("forward", _forward), ("random", _uniform))
+        }
+        for future in as_completed([optimum_future, *q_futures]):
+            progress.advance(o_task if future is optimum_future else q_task)
         q_runs = [f.result() for f in q_futures]
         optimum = optimum_future.result()
     q_10k = np.array([r.final_length_10k for r in q_runs])
@@ -122,27 +134,7 @@ def run_mountain_car(
         "learn_s_per_trial": float(np.mean([r.learn_s for r in q_runs])),
         "wall_s": float(sum(r.wall_s for r in q_runs)),
     }
-
-    def forward(_rng: np.random.Generator, n: int) -> NDArray[np.int64]:
-        return np.full(n, 2)
-
-    def uniform(rng: np.random.Generator, n: int) -> NDArray[np.int64]:
-        return rng.integers(0, 3, n)
-
-    for name, policy in (("forward", forward), ("random", uniform)):
-        n = min(trials, 10)
-        # fixed policies: FRESH_EPISODES fresh starts in all, split over the n trials
-        lengths = np.array(
-            bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES // n, fresh=True)
-        )
-        fixed = np.array(bench.fixed_policy_lengths(policy, n, seed))
-        methods[name] = {
-            "mean": float(lengths.mean()),
-            "std_error": _std_error(lengths),
-            "std": float(lengths.std()),
-            "per_trial": lengths.round(3).tolist(),
-            "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
-        }
+    methods |= {name: f.result() for name, f in fixed_futures.items()}
     fresh_optimum = optimum.mean_length_100k is not None
     methods["optimum"] = {
         # the fresh 100k figure where computed (the full run), else the fixed set's (--quick)
@@ -164,8 +156,28 @@ def run_mountain_car(
     return results
 
 
-FRESH_EPISODES = 100_000
-"""Fresh starts per trial for the headline scores (`mountain_car.train_sonql`'s default)."""
+def _forward(_rng: np.random.Generator, n: int) -> NDArray[np.int64]:
+    return np.full(n, 2)
+
+
+def _uniform(rng: np.random.Generator, n: int) -> NDArray[np.int64]:
+    return rng.integers(0, 3, n)
+
+
+def _fixed_policy(
+    policy: Callable[[np.random.Generator, int], NDArray[np.int64]], n: int, seed: int
+) -> dict[str, Any]:
+    """A policy that ignores the state over `n` trials: FRESH_EPISODES fresh starts in all,
+    split over them, and the 10k fixed set (in a worker, beside the optimum)."""
+    lengths = np.array(bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES // n, fresh=True))
+    fixed = np.array(bench.fixed_policy_lengths(policy, n, seed))
+    return {
+        "mean": float(lengths.mean()),
+        "std_error": _std_error(lengths),
+        "std": float(lengths.std()),
+        "per_trial": lengths.round(3).tolist(),
+        "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
+    }
 
 
 def _std_error(values: NDArray[np.float64]) -> float:
@@ -175,6 +187,7 @@ def _std_error(values: NDArray[np.float64]) -> float:
 
 def table(results: dict[str, Any]) -> str:
     """The paper's table, ours beside it, as plain text for the terminal."""
+    fresh = results["methods"]["sonql_d470"].get("fresh_episodes", FRESH_EPISODES)
     paper = {
         "forward": "86",
         "random": "110",
@@ -188,7 +201,8 @@ def table(results: dict[str, Any]) -> str:
     }
     lines = [
         "ours: mean ± standard error over trials, each trial's final policy on its own fresh "
-        "starts (100k; the optimum under --quick: the 10k fixed set); std over trials; "
+        f"starts ({fresh // 1000}k; the optimum under --quick: the 10k fixed set); std over "
+        "trials; "
         "fixed: the 10k fixed starts (for paired differences only)",
         f"{'method':<12} {'paper':>16} {'ours (fresh)':>16} {'std':>6} {'worst':>6} "
         f"{'fixed 10k':>9} {'last 500':>15}",

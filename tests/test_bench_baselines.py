@@ -141,3 +141,13 @@ def test_the_quick_optimum_skips_the_large_evaluation() -> None:
     assert result.mean_length_100k is None and result.lower_bound_100k is None
     assert result.std_error is None
     assert result.lower_bound_10k <= result.mean_length_10k < 60
+
+
+def test_the_quick_optimum_scores_only_its_finest_grid() -> None:
+    every = optimum.compute_optimum(sizes=(51, 101), lookahead=1, lb_cells=200, large_starts=0)
+    finest = optimum.compute_optimum(
+        sizes=(51, 101), lookahead=1, lb_cells=200, large_starts=0, every_grid=False
+    )
+    assert [n for n, _ in every.convergence] == [51, 101]
+    assert finest.convergence == every.convergence[-1:]
+    assert finest.mean_length_10k == every.mean_length_10k
