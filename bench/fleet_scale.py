@@ -267,7 +267,7 @@ def daemons_step(n: int, minutes: float, out: Path) -> dict[str, Any]:
         "lateness_max_ms": max(r["tick_lateness"]["max_ms"] for r in rt.values()),
         "reading_to_command_p99_ms": max(r["reading_to_command"]["p99_ms"] for r in rt.values()),
     }
-    trips = [r["plant_round_trip"] for r in rt.values() if "plant_round_trip" in r]
+    trips = [t for r in rt.values() if (t := r.get("plant_round_trip", {})).get("n")]
     plant = {f"plant_round_trip_{p}_ms": max(t[f"{p}_ms"] for t in trips) for p in ("p50", "p99")}
     return {
         "daemons": n,

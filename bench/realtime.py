@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
 import subprocess
@@ -103,7 +104,10 @@ def main() -> None:
     before = cpu_times()
     try:
         config = args.out / "bench-config.json"  # the learner free-running, saturating a core
-        overrides = {"learner": {"sweeps_per_sample": None}} | args.override
+        if not isinstance(args.override, dict):
+            raise SystemExit(f"--override: a JSON object, got {args.override!r}")
+        learner = {"sweeps_per_sample": None} | args.override.get("learner", {})
+        overrides = args.override | {"learner": learner}
         free = load(CONFIG_DIR / "uris-yaw.toml", overrides)
         config.write_text(free.model_dump_json())
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
@@ -147,7 +151,7 @@ def main() -> None:
     rows = {name: rt[name] for name in names if name in rt}
     rows["wake probe (the floor)"] = result["wake_probe"]
     for name, f in rows.items():
-        cells = "  ".join(f"{p} {f[p + '_ms']:.3f} ms" for p in ("p50", "p99", "max"))
+        cells = "  ".join(f"{p} {f.get(p + '_ms', math.nan):.3f} ms" for p in ("p50", "p99", "max"))
         print(f"{name:24s} {cells}")
     for late in result["late_ticks"]:
         print(

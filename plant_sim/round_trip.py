@@ -23,19 +23,24 @@ KEEP_TRIPS = 100_000
 class RoundTrips:
     """Reading put → first command with its stamp, s, on `time.monotonic()`.
 
-    `sent` runs on the plant's loop, `answered` on Zenoh's thread: each is one dict operation
-    (atomic under the GIL), and a stamp is timed once, by the first command that answers it.
+    `sent` runs on the plant's loop, `answered` on Zenoh's thread: they share only the dict,
+    each touching it with single operations (atomic under the GIL; no iteration over it, which
+    the other thread could change), and a stamp is timed once, by the first command that
+    answers it.
     """
 
     def __init__(self) -> None:
         self._put: dict[float, float] = {}
+        self._order: deque[float] = deque()
+        """The stamps sent, oldest first (the loop's thread only)."""
         self.seconds: deque[float] = deque(maxlen=KEEP_TRIPS)
 
     def sent(self, stamp: float) -> None:
         """A reading stamped `stamp` is being put now."""
         self._put[stamp] = time.monotonic()
-        if len(self._put) > KEEP_STAMPS:
-            self._put.pop(next(iter(self._put)), None)
+        self._order.append(stamp)
+        if len(self._order) > KEEP_STAMPS:
+            self._put.pop(self._order.popleft(), None)
 
     def answered(self, stamp: float, arrival: float) -> None:
         """A valid command answering the reading stamped `stamp` arrived at `arrival`."""

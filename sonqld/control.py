@@ -127,8 +127,9 @@ class _Learnt:
     inputs: ActionInputs = field(init=False)
     """The network's inputs for every action, the state written per tick."""
     state_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
+    """What `config.out_of_range` accepts of a state, widened once: it checks every tick."""
     reward_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
-    """What `config.out_of_range` accepts, widened once: it checks every tick."""
+    """The same for the reward."""
 
     def __post_init__(self) -> None:
         c = self.config

@@ -327,6 +327,7 @@ def run_demo(args: argparse.Namespace) -> int:
         needed = {(robots[0], "learner")} | {(r, "daemon") for r in robots}
         _wait(lambda: needed <= progress.alive, 60.0 * len(robots), "learner and daemons")
         plant_metrics = out / PLANT_METRICS
+        plant_metrics.unlink(missing_ok=True)  # a reused --out: never report an old run's
         plant = _spawn(
             stack,
             [*plant_argv(args, cfg, robots, endpoint), "--metrics", str(plant_metrics)],

@@ -12,6 +12,7 @@ easier than the distribution (the optimum: 48.88 on it, 49.2 in expectation).
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import time
 from collections.abc import Callable, Iterator
@@ -344,6 +345,42 @@ def fixed_policy_lengths(
     return lengths
 
 
+def std_error(values: NDArray[np.float64]) -> float:
+    """The standard error of the mean over trials (NaN for one trial)."""
+    return float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else math.nan
+
+
+def forward_policy(_rng: np.random.Generator, n: int) -> NDArray[np.int64]:
+    """Full throttle forward, whatever the state."""
+    return np.full(n, 2)
+
+
+def random_policy(rng: np.random.Generator, n: int) -> NDArray[np.int64]:
+    """A uniformly random force each step."""
+    return rng.integers(0, 3, n)
+
+
+def fixed_policy_summary(
+    policy: Callable[[np.random.Generator, int], NDArray[np.int64]],
+    n_trials: int,
+    seed: int,
+    fresh_episodes: int,
+) -> dict[str, Any]:
+    """The benchmark's row for a policy that ignores the state: `fresh_episodes` fresh starts
+    split over `n_trials` trials (mean, its standard error over them), and the 10k fixed set."""
+    lengths = np.array(
+        fixed_policy_lengths(policy, n_trials, seed, fresh_episodes // n_trials, fresh=True)
+    )
+    fixed = np.array(fixed_policy_lengths(policy, n_trials, seed))
+    return {
+        "mean": float(lengths.mean()),
+        "std_error": std_error(lengths),
+        "std": float(lengths.std()),
+        "per_trial": lengths.round(3).tolist(),
+        "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
+    }
+
+
 def save_weights(run: SonqlRun, directory: Path, name: str) -> list[str]:
     """Each trial's final weights, in the format the learner publishes (schemas.Weights)."""
     directory.mkdir(parents=True, exist_ok=True)
@@ -380,8 +417,12 @@ __all__ = [
     "SonqlRun",
     "config_dict",
     "fixed_policy_lengths",
+    "fixed_policy_summary",
+    "forward_policy",
+    "random_policy",
     "save_weights",
     "start_workers",
+    "std_error",
     "train_sonql",
     "train_sonql_parallel",
     "write_results",

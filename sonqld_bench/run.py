@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from concurrent.futures import Future, as_completed
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from sonqld_bench import mountain_car as bench
@@ -32,8 +30,9 @@ evaluation: 5 s instead of 50."""
 FRESH_EPISODES = 100_000
 """Fresh starts per trial for the headline scores (`mountain_car.train_sonql`'s default)."""
 QUICK_FRESH_EPISODES = 10_000
-"""The quick run scores each final policy on this many fresh starts: still an unbiased
-estimate, whose per-trial standard error (≈ 0.04) is small beside the spread over trials."""
+"""The quick run scores each final SONQL policy on this many fresh starts: still unbiased; the
+per-trial scoring error (≈ 0.3 steps, 0.1 at 100,000) is small beside the spread over trials
+(≈ 2) and is part of the standard error reported, which is taken over the trials' scores."""
 
 
 def run_mountain_car(
@@ -104,8 +103,10 @@ def run_mountain_car(
             pool.pool.submit(run_qlearning, seed + t) for t in range(q_trials)
         ]
         fixed_futures = {
-            name: pool.pool.submit(_fixed_policy, policy, min(trials, 10), seed)
-            for name, policy in (("forward", _forward), ("random", _uniform))
+            name: pool.pool.submit(
+                bench.fixed_policy_summary, policy, min(trials, 10), seed, FRESH_EPISODES
+            )
+            for name, policy in (("forward", bench.forward_policy), ("random", bench.random_policy))
         }
         for future in as_completed([optimum_future, *q_futures]):
             progress.advance(o_task if future is optimum_future else q_task)
@@ -115,7 +116,7 @@ def run_mountain_car(
     q_fresh = np.array([r.final_length_fresh for r in q_runs])
     methods["qlearning"] = {
         "mean": float(q_fresh.mean()),
-        "std_error": _std_error(q_fresh),
+        "std_error": bench.std_error(q_fresh),
         "std": float(q_fresh.std()),
         "worst": float(q_fresh.max()),
         "per_trial": q_fresh.round(3).tolist(),
@@ -156,35 +157,6 @@ def run_mountain_car(
     return results
 
 
-def _forward(_rng: np.random.Generator, n: int) -> NDArray[np.int64]:
-    return np.full(n, 2)
-
-
-def _uniform(rng: np.random.Generator, n: int) -> NDArray[np.int64]:
-    return rng.integers(0, 3, n)
-
-
-def _fixed_policy(
-    policy: Callable[[np.random.Generator, int], NDArray[np.int64]], n: int, seed: int
-) -> dict[str, Any]:
-    """A policy that ignores the state over `n` trials: FRESH_EPISODES fresh starts in all,
-    split over them, and the 10k fixed set (in a worker, beside the optimum)."""
-    lengths = np.array(bench.fixed_policy_lengths(policy, n, seed, FRESH_EPISODES // n, fresh=True))
-    fixed = np.array(bench.fixed_policy_lengths(policy, n, seed))
-    return {
-        "mean": float(lengths.mean()),
-        "std_error": _std_error(lengths),
-        "std": float(lengths.std()),
-        "per_trial": lengths.round(3).tolist(),
-        "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
-    }
-
-
-def _std_error(values: NDArray[np.float64]) -> float:
-    """The standard error of the mean over trials (NaN for one trial)."""
-    return float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
-
-
 def table(results: dict[str, Any]) -> str:
     """The paper's table, ours beside it, as plain text for the terminal."""
     fresh = results["methods"]["sonql_d470"].get("fresh_episodes", FRESH_EPISODES)
@@ -201,8 +173,8 @@ def table(results: dict[str, Any]) -> str:
     }
     lines = [
         "ours: mean ± standard error over trials, each trial's final policy on its own fresh "
-        f"starts ({fresh // 1000}k; the optimum under --quick: the 10k fixed set); std over "
-        "trials; "
+        f"starts (SONQL {fresh // 1000}k, Q-learning 100k, forward and random 100k split over "
+        "the trials; the optimum under --quick: the 10k fixed set); std over trials; "
         "fixed: the 10k fixed starts (for paired differences only)",
         f"{'method':<12} {'paper':>16} {'ours (fresh)':>16} {'std':>6} {'worst':>6} "
         f"{'fixed 10k':>9} {'last 500':>15}",

@@ -153,3 +153,18 @@ def test_training_is_reproducible_under_a_seed() -> None:
 
     assert final(1) == final(1)
     assert final(1) != final(2)
+
+
+def test_one_pool_serves_several_runs_as_their_own_pools_would() -> None:
+    """`sonqld bench mountain-car` starts its workers once: a run on them gives what it gives
+    alone, its progress counted from 0 again."""
+    config, steps = bench.MOUNTAIN_CAR, []
+    with bench.start_workers(2) as workers:
+        first = bench.train_sonql_parallel(config, 2, 60, 5, 30, workers, fresh_episodes=200)
+        second = bench.train_sonql_parallel(
+            config, 2, 60, 6, 30, workers, steps.append, fresh_episodes=200
+        )
+    for run, seed in ((first, 5), (second, 6)):
+        alone = bench.train_sonql(config, 2, 60, seed, 30, fresh_episodes=200)
+        assert run.final_fresh == alone.final_fresh and run.lengths == alone.lengths
+    assert second.fresh_episodes == 200 and sum(steps) == 60

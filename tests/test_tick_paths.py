@@ -58,21 +58,54 @@ def test_one_state_scales_as_the_array_form() -> None:
         state = rng.uniform(-20.0, 20.0, 3) * rng.choice([1e-3, 1.0, 1e3])
         got = np.array(config.scale_one_state(state.tolist()))
         assert got.tobytes() == config.scale_state(state).tobytes()
+        single = state.astype(np.float32)  # a behaviour's numpy values: float64 first, as there
+        got = np.array(config.scale_one_state(list(single)))
+        assert got.tobytes() == config.scale_state(single).tobytes()
 
 
-def test_widened_bounds_accept_what_within_accepts() -> None:
+def test_widened_bounds_accept_what_the_range_check_always_accepted() -> None:
+    def old_within(values, lows, highs):  # type: ignore[no-untyped-def]  # before widened()
+        return all(
+            lo - RANGE_MARGIN * (hi - lo) <= x <= hi + RANGE_MARGIN * (hi - lo)
+            for x, lo, hi in zip(values, lows, highs, strict=False)
+        )
+
     rng = np.random.default_rng(11)
     lows, highs = (-1.2, -0.07, 0.0), (0.6, 0.07, 1e-9)
     bounds = widened(lows, highs)
-    for lo, hi, wlo, whi in zip(lows, highs, *bounds, strict=True):
-        assert wlo == lo - RANGE_MARGIN * (hi - lo) and whi == hi + RANGE_MARGIN * (hi - lo)
     for _ in range(2000):
         values = [
             rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo))
             for lo, hi in zip(lows, highs, strict=True)
         ]
-        assert inside(values, *bounds) == within(values, lows, highs)
+        assert (
+            inside(values, *bounds)
+            == within(values, lows, highs)
+            == old_within(values, lows, highs)
+        )
+    for edge in (bounds[0], bounds[1]):  # the widened bounds themselves are inside
+        assert inside(edge, *bounds) and old_within(edge, lows, highs)
     assert not inside([float("nan"), 0.0, 0.0], *bounds)
+
+
+def test_the_tick_s_range_check_is_the_config_s() -> None:
+    from sonqld.contract import Sensed
+    from sonqld.control import _Learnt
+
+    config = SONQLConfig(
+        state_low=(-1.0, -2.0), state_high=(1.0, 2.0), action_low=-1.0, action_high=1.0,
+        n_actions=3,
+    )  # fmt: skip
+    slot = _Learnt(config, 0.1, 1, config.actions(), config.scale_action(config.actions()))
+    rng = np.random.default_rng(13)
+    values = [*rng.uniform(-3.0, 3.0, 200), float("nan"), 1.1, -2.2, 2.2]
+    for _ in range(3000):
+        state = tuple(rng.choice(values, 2))
+        end = None if rng.random() < 0.5 else tuple(rng.choice(values, 2))
+        reward = float(rng.choice([*rng.uniform(-1.5, 1.5, 5), float("nan")]))
+        now = Sensed(state=state, reward=reward, end_state=end)
+        want = config.out_of_range(state, None, reward, end or ())
+        assert slot.out_of_range(now) == want
 
 
 def test_nearest_action_is_argmin_with_its_ties() -> None:

@@ -217,3 +217,35 @@ def test_round_trips_time_each_reading_once_by_its_first_answer(
     trips.answered(0.0, 11.0)  # forgotten: older than the newest KEEP_STAMPS unanswered
     trips.answered(float(round_trip.KEEP_STAMPS), 10.5)
     assert list(trips.seconds) == [pytest.approx(0.002), pytest.approx(0.5)]
+
+
+def test_round_trips_take_sends_and_answers_from_two_threads_at_once() -> None:
+    """The plant's loop sends while Zenoh's thread answers: neither may break the other."""
+    import threading
+
+    from plant_sim import round_trip
+
+    trips = round_trip.RoundTrips()
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def answer() -> None:
+        k = 0
+        while not stop.is_set():
+            try:
+                trips.answered(float(k % 5000), time.monotonic())
+            except BaseException as exc:  # whatever it is, the test reports it
+                errors.append(exc)
+                return
+            k += 7
+
+    thread = threading.Thread(target=answer)
+    thread.start()
+    try:
+        for k in range(200_000):
+            trips.sent(float(k % 5000))
+    finally:
+        stop.set()
+        thread.join()
+    assert errors == [] and len(trips.seconds) > 0
+    assert len(trips._put) <= round_trip.KEEP_STAMPS

@@ -230,10 +230,11 @@ class SONQLConfig(LearningSettings):
         return _to_unit(np.asarray(state, dtype=np.float64), lo, hi)
 
     def scale_one_state(self, state: Sequence[float]) -> list[float]:
-        """`scale_state` of one state in Python floats, the same arithmetic: a control tick
-        scales one state, and numpy's calls cost more than the sums."""
+        """`scale_state` of one state in Python floats, the same arithmetic (each value taken
+        as a float64 first, as there): a control tick scales one state, and numpy's calls cost
+        more than the sums."""
         return [
-            2.0 * (x - lo) / (hi - lo) - 1.0
+            2.0 * (float(x) - lo) / (hi - lo) - 1.0
             for x, lo, hi in zip(state, self.state_low, self.state_high, strict=True)
         ]
 
