@@ -30,9 +30,9 @@ from numpy.typing import NDArray
 
 from schemas import LearningSample, Telemetry, Weights, WireMessage
 from sonqld.appconfig import AppConfig, Change
-from sonqld.contract import Behaviour, Sensed
+from sonqld.contract import Behaviour
 from sonqld.core import Layers
-from sonqld.core.config import SONQLConfig, inside, widened
+from sonqld.core.config import Ranges, SONQLConfig
 from sonqld.core.network import ActionInputs
 from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 
@@ -126,24 +126,12 @@ class _Learnt:
     """The tick of the last proposal."""
     inputs: ActionInputs = field(init=False)
     """The network's inputs for every action, the state written per tick."""
-    state_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
-    """What `config.out_of_range` accepts of a state, widened once: it checks every tick."""
-    reward_bounds: tuple[tuple[float, ...], tuple[float, ...]] = field(init=False)
-    """The same for the reward."""
+    ranges: Ranges = field(init=False)
+    """`config.ranges()`, widened once: the tick checks every reading against them."""
 
     def __post_init__(self) -> None:
-        c = self.config
-        self.inputs = ActionInputs(self.scaled_actions, c.state_dim)
-        self.state_bounds = widened(c.state_low, c.state_high)
-        self.reward_bounds = widened((c.reward_low,), (c.reward_high,))
-
-    def out_of_range(self, now: Sensed) -> bool:
-        """`config.out_of_range(now.state, None, now.reward, now.end_state or ())`."""
-        return not (
-            inside(now.state, *self.state_bounds)
-            and inside((now.reward,), *self.reward_bounds)
-            and (now.end_state is None or inside(now.end_state, *self.state_bounds))
-        )
+        self.inputs = ActionInputs(self.scaled_actions, self.config.state_dim)
+        self.ranges = self.config.ranges()
 
 
 @dataclass(frozen=True)
@@ -291,7 +279,8 @@ class Controller:
         """
         sensed = self.behaviour.sense(reading, list(self.learnt))
         for dof, now in sensed.items():  # a behaviour's bug must not reach the network
-            if self.learnt[dof].out_of_range(now):
+            ranges = self.learnt[dof].ranges
+            if ranges.out_of_range(now.state, None, now.reward, now.end_state or ()):
                 self.rejections[f"{self.reading_topic}:out_of_range"] += 1
                 return None
         self.last_seq, self.last_stamp = reading.seq, reading.stamp

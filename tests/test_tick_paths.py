@@ -88,24 +88,26 @@ def test_widened_bounds_accept_what_the_range_check_always_accepted() -> None:
     assert not inside([float("nan"), 0.0, 0.0], *bounds)
 
 
-def test_the_tick_s_range_check_is_the_config_s() -> None:
-    from sonqld.contract import Sensed
-    from sonqld.control import _Learnt
-
+def test_the_widened_ranges_check_what_the_config_always_checked() -> None:
     config = SONQLConfig(
         state_low=(-1.0, -2.0), state_high=(1.0, 2.0), action_low=-1.0, action_high=1.0,
         n_actions=3,
     )  # fmt: skip
-    slot = _Learnt(config, 0.1, 1, config.actions(), config.scale_action(config.actions()))
+    ranges = config.ranges()
+    state_range, reward_range = (config.state_low, config.state_high), ((-1.0,), (1.0,))
     rng = np.random.default_rng(13)
     values = [*rng.uniform(-3.0, 3.0, 200), float("nan"), 1.1, -2.2, 2.2]
     for _ in range(3000):
         state = tuple(rng.choice(values, 2))
         end = None if rng.random() < 0.5 else tuple(rng.choice(values, 2))
         reward = float(rng.choice([*rng.uniform(-1.5, 1.5, 5), float("nan")]))
-        now = Sensed(state=state, reward=reward, end_state=end)
-        want = config.out_of_range(state, None, reward, end or ())
-        assert slot.out_of_range(now) == want
+        want = not (  # `out_of_range` before `Ranges`
+            within(state, *state_range)
+            and within(end or (), *state_range)
+            and within((reward,), *reward_range)
+        )
+        got = ranges.out_of_range(state, None, reward, end or ())
+        assert got == config.out_of_range(state, None, reward, end or ()) == want
 
 
 def test_nearest_action_is_argmin_with_its_ties() -> None:

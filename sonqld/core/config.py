@@ -8,6 +8,7 @@ the same thing on every variable (the paper's "normalised variables").
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal, Self
 
 import numpy as np
@@ -43,6 +44,34 @@ def widened(
 def inside(values: Sequence[float], lows: Sequence[float], highs: Sequence[float]) -> bool:
     """Whether each value lies in its [low, high] (a NaN never does)."""
     return all(lo <= x <= hi for x, lo, hi in zip(values, lows, highs, strict=False))
+
+
+Bounds = tuple[tuple[float, ...], tuple[float, ...]]
+
+
+@dataclass(frozen=True, slots=True)
+class Ranges:
+    """A stream's ranges widened once (`SONQLConfig.ranges`): what `out_of_range` checks, for
+    a caller that checks every sample against the same ranges (the control tick)."""
+
+    state: Bounds
+    action: Bounds
+    reward: Bounds
+
+    def out_of_range(
+        self,
+        state: Sequence[float] = (),
+        action: float | None = None,
+        reward: float | None = None,
+        next_state: Sequence[float] = (),
+    ) -> bool:
+        """`SONQLConfig.out_of_range`."""
+        return not (
+            inside(state, *self.state)
+            and inside(next_state, *self.state)
+            and (action is None or inside((action,), *self.action))
+            and (reward is None or inside((reward,), *self.reward))
+        )
 
 
 class LearningSettings(BaseModel):
@@ -186,11 +215,14 @@ class SONQLConfig(LearningSettings):
         """Whether any given value lies beyond its range by more than RANGE_MARGIN of the span
         (`within`). Finite but absurd values from a buggy or hostile peer stop here, before the
         scalings and the network."""
-        return not (
-            within(state, self.state_low, self.state_high)
-            and within(next_state, self.state_low, self.state_high)
-            and within(() if action is None else (action,), (self.action_low,), (self.action_high,))
-            and within(() if reward is None else (reward,), (self.reward_low,), (self.reward_high,))
+        return self.ranges().out_of_range(state, action, reward, next_state)
+
+    def ranges(self) -> Ranges:
+        """The ranges `out_of_range` checks, widened."""
+        return Ranges(
+            widened(self.state_low, self.state_high),
+            widened((self.action_low,), (self.action_high,)),
+            widened((self.reward_low,), (self.reward_high,)),
         )
 
     @property
