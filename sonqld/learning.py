@@ -152,14 +152,15 @@ class StreamLearner:
         (history re-delivers what a checkpoint already holds), a gap adds to `missed`. Which
         source may feed the stream is the caller's to decide (`sonqld.identity.Follower`):
         another one starts a new count (a restarted daemon's `seq` starts again at 0). Values
-        beyond the stream's ranges (`SONQLConfig.out_of_range`) are `out_of_range`. With
+        beyond the stream's ranges (`SONQLConfig.ranges`) are `out_of_range`. With
         n-step returns the sample is folded with the ones before it of the same feed
         (`returns`); a gap or a new source ends the fold.
         """
         config = self.sonql.config
         if len(sample.state) != config.state_dim:
             return "state_size"
-        if config.out_of_range(sample.state, sample.action, sample.reward, sample.next_state):
+        ranges = config.ranges()
+        if ranges.out_of_range(sample.state, sample.action, sample.reward, sample.next_state):
             return "out_of_range"
         f = self.feed(feed)
         folded: list[Transition] = []

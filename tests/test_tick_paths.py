@@ -106,8 +106,7 @@ def test_the_widened_ranges_check_what_the_config_always_checked() -> None:
             and within(end or (), *state_range)
             and within((reward,), *reward_range)
         )
-        got = ranges.out_of_range(state, None, reward, end or ())
-        assert got == config.out_of_range(state, None, reward, end or ()) == want
+        assert ranges.out_of_range(state, None, reward, end or ()) == want
 
 
 def test_nearest_action_is_argmin_with_its_ties() -> None:

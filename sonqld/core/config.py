@@ -65,7 +65,7 @@ class Ranges:
         reward: float | None = None,
         next_state: Sequence[float] = (),
     ) -> bool:
-        """`SONQLConfig.out_of_range`."""
+        """Whether any given value lies beyond its widened range (or is NaN)."""
         return not (
             inside(state, *self.state)
             and inside(next_state, *self.state)
@@ -205,20 +205,10 @@ class SONQLConfig(LearningSettings):
             )
         return self
 
-    def out_of_range(
-        self,
-        state: Sequence[float] = (),
-        action: float | None = None,
-        reward: float | None = None,
-        next_state: Sequence[float] = (),
-    ) -> bool:
-        """Whether any given value lies beyond its range by more than RANGE_MARGIN of the span
-        (`within`). Finite but absurd values from a buggy or hostile peer stop here, before the
-        scalings and the network."""
-        return self.ranges().out_of_range(state, action, reward, next_state)
-
     def ranges(self) -> Ranges:
-        """The ranges `out_of_range` checks, widened."""
+        """The ranges widened by RANGE_MARGIN of their spans: finite but absurd values from a
+        buggy or hostile peer stop at their `out_of_range`, before the scalings and the
+        network."""
         return Ranges(
             widened(self.state_low, self.state_high),
             widened((self.action_low,), (self.action_high,)),
