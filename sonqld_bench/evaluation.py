@@ -66,6 +66,20 @@ def car_step(position: float, velocity: float, force: float) -> tuple[float, flo
     return p, v
 
 
+@numba.njit(cache=True)
+def car_steps(
+    state: NDArray[np.float64], force: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """`mountain_car.step_batch` on states (n, 2) of [p, v], in one call: (next states, goal)."""
+    next_state = np.empty_like(state)
+    goal = np.empty(state.shape[0], np.bool_)
+    for i in range(state.shape[0]):
+        p, v = car_step(state[i, 0], state[i, 1], force[i])
+        next_state[i, 0], next_state[i, 1] = p, v
+        goal[i] = p >= mc.GOAL_POSITION
+    return next_state, goal
+
+
 def fixed_starts(n: int, seed: int = 2003) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A reproducible set of `n` random starts, shared by every method's final evaluation."""
     return mc.random_starts(np.random.default_rng(seed), n)

@@ -34,7 +34,13 @@ from schemas import Weights, encode
 from sonqld.core import SONQLConfig, epsilon_greedy, q_values
 from sonqld.core.network import select
 from sonqld.core.sonql import SONQL
-from sonqld_bench.evaluation import episode_lengths, fixed_starts, fresh_starts, greedy_lengths
+from sonqld_bench.evaluation import (
+    car_steps,
+    episode_lengths,
+    fixed_starts,
+    fresh_starts,
+    greedy_lengths,
+)
 
 Progress = Callable[[int], None]
 """Called with the number of SONQL iterations just completed (for a progress bar)."""
@@ -162,21 +168,23 @@ def train_sonql(
     rng = np.random.default_rng([seed, 1])
     actions = config.actions()
     scaled_actions = config.scale_action(actions)
-    p, v = mc.random_starts(rng, n_trials)
+    state = np.stack(mc.random_starts(rng, n_trials), axis=1)  # [p, v] per trial
     steps = np.zeros(n_trials, np.int64)
     run = SonqlRun(density=config.density)
     for it in range(1, iterations + 1):
-        state = np.stack([p, v], axis=1)
         q = q_values(agent.online_layers(), config.scale_state(state), scaled_actions)
         choice = epsilon_greedy(q, config.epsilon, rng)
-        p, v, goal = mc.step_batch(p, v, actions[choice])
-        agent.observe(state, actions[choice], mc.reward(goal), np.stack([p, v], axis=1), goal)
+        next_state, goal = car_steps(state, actions[choice])
+        agent.observe(state, actions[choice], mc.reward(goal), next_state, goal)
         agent.learn()
         steps += 1
         restart = goal | (steps >= mc.MAX_STEPS)
         if restart.any():
-            p[restart], v[restart] = mc.random_starts(rng, int(restart.sum()))
+            next_state[restart, 0], next_state[restart, 1] = mc.random_starts(
+                rng, int(restart.sum())
+            )
             steps[restart] = 0
+        state = next_state
         if it % eval_every == 0 or it == iterations:
             t_eval = time.perf_counter()
             sp, sv = mc.random_starts(rng, n_trials * eval_episodes)

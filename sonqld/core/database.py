@@ -14,6 +14,8 @@ occupied prefix stays compact. An insert costs one pass over that prefix, O(size
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
@@ -73,32 +75,36 @@ class SampleDatabase:
         `state`, `action` and `scaled_reward` (each in [-1, 1]) form the distance key; `reward`
         is stored as given, for the TD target.
         """
-        key = np.concatenate(
-            [state, action[:, None], scaled_reward[:, None]], axis=1, dtype=np.float32
+        n, width = self.n_dbs, self.state_dim
+        given = (
+            _rows("state", state, np.float32, (n, width)),
+            _rows("action", action, np.float32, (n,)),
+            _rows("reward", reward, np.float32, (n,)),
+            _rows("scaled_reward", scaled_reward, np.float32, (n,)),
+            _rows("next_state", next_state, np.float32, (n, width)),
+            _rows("terminal", terminal, np.bool_, (n,)),
+            _rows("seq", np.zeros(n, np.int64) if seq is None else seq, np.int64, (n,)),
+            _rows("steps", np.ones(n, np.int64) if steps is None else steps, np.int64, (n,)),
         )
-        if key.shape != (self.n_dbs, self.key.shape[2]) or not 0 <= self.used <= self.capacity:
-            raise ValueError(  # the compiled pass below checks no bounds
-                f"an insert needs one key of {self.key.shape[2]} per database ({self.n_dbs}) "
-                f"and a prefix within the capacity, got {key.shape} and {self.used}"
-            )
-        evicted = np.zeros(self.n_dbs, np.int64)
-        slot = np.zeros(self.n_dbs, np.int64)
-        _evict(self.key, self.valid, self.used, key, np.float32(self.density**2), evicted, slot)
-        if (slot < 0).any():  # full rows: their first free slot is the first of the new half
-            slot[slot < 0] = self.capacity
+        if not 0 <= self.used <= self.capacity:
+            raise ValueError(f"the prefix {self.used} lies outside the capacity {self.capacity}")
+        if self.used == self.capacity:  # a row may be full: its free slot is in the new half
             self._grow()
-        rows = np.arange(self.n_dbs)
-        self.state[rows, slot] = state
-        self.action[rows, slot] = action
-        self.reward[rows, slot] = reward
-        self.next_state[rows, slot] = next_state
-        self.terminal[rows, slot] = terminal
-        self.seq[rows, slot] = 0 if seq is None else seq
-        self.steps[rows, slot] = 1 if steps is None else steps
-        self.key[rows, slot] = key
-        self.valid[rows, slot] = True
-        self.used = max(self.used, int(slot.max()) + 1)
-        self.slots = slot
+        evicted = np.zeros(n, np.int64)
+        self.slots = np.zeros(n, np.int64)
+        stored = (self.state, self.action, self.reward, self.next_state, self.terminal)
+        self.used = _insert(
+            self.key,
+            self.valid,
+            self.used,
+            np.float32(self.density**2),
+            stored,
+            self.seq,
+            self.steps,
+            given,
+            evicted,
+            self.slots,
+        )
         self.changes += 1
         return evicted
 
@@ -109,6 +115,43 @@ class SampleDatabase:
             new = np.zeros((old.shape[0], 2 * old.shape[1], *old.shape[2:]), old.dtype)
             new[:, : old.shape[1]] = old
             setattr(self, name, new)
+
+
+def _rows(name: str, value: object, dtype: type, shape: tuple[int, ...]) -> NDArray[Any]:
+    """`value` as one row per database, of the stored dtype (the compiled insert checks no
+    bounds, so a wrong shape is refused here)."""
+    rows: NDArray[Any] = np.asarray(value, dtype)
+    if rows.shape != shape:
+        raise ValueError(f"an insert's {name} must be {shape}, got {rows.shape}")
+    return rows
+
+
+@njit(cache=True, error_model="numpy")
+def _insert(keys, valid, used, density2, stored, seq, steps, given, evicted, slot):  # type: ignore[no-untyped-def]
+    """Per database t: evict (`_evict`) around the new sample's key [s, a, scaled r], then write
+    the sample into the lowest free slot, slot[t]; returns the new prefix length. The caller
+    grows the arrays first wherever a row could be full."""
+    state, action, reward, scaled_reward, next_state, terminal, new_seq, new_steps = given
+    width = state.shape[1]
+    key = np.empty((state.shape[0], width + 2), np.float32)
+    key[:, :width] = state
+    key[:, width] = action
+    key[:, width + 1] = scaled_reward
+    _evict(keys, valid, used, key, density2, evicted, slot)
+    stored_state, stored_action, stored_reward, stored_next, stored_terminal = stored
+    for t in range(state.shape[0]):
+        n = slot[t]
+        stored_state[t, n] = state[t]
+        stored_action[t, n] = action[t]
+        stored_reward[t, n] = reward[t]
+        stored_next[t, n] = next_state[t]
+        stored_terminal[t, n] = terminal[t]
+        seq[t, n] = new_seq[t]
+        steps[t, n] = new_steps[t]
+        keys[t, n] = key[t]
+        valid[t, n] = True
+        used = max(used, n + 1)
+    return used
 
 
 @njit(cache=True, error_model="numpy")

@@ -23,6 +23,7 @@ database holds each sample's mirror image too. Both act in `observe`, before any
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,13 @@ from sonqld.core.config import SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, init_layers
 from sonqld.core.sequential import sequential_sweep
-from sonqld.core.torch_network import augment, forward_augmented, q_all_actions, unaugment
+from sonqld.core.torch_network import (
+    augment,
+    forward_augmented,
+    q_all_actions,
+    unaugment,
+    unaugment_arrays,
+)
 
 
 class SONQL:
@@ -67,6 +74,15 @@ class SONQL:
             config.scale_action(config.actions()), dtype=torch.float32, device=self.device
         )
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
+        self._scaling = (
+            np.asarray(config.state_low, np.float64),
+            np.asarray(config.state_high, np.float64),
+            *(float(x) for x in (config.action_low, config.action_high)),
+            *(float(x) for x in (config.reward_low, config.reward_high)),
+            float(config.value_scale),
+            float(config.gamma),
+        )
+        """`observe`'s scaling constants, as `_scaled_sample` takes them."""
         can_compile = (
             compiled is not False
             and config.update == "batch"
@@ -80,6 +96,8 @@ class SONQL:
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
         """`_database_key()` when `_arrays` were last current."""
+        self._views_of: tuple[torch.Tensor, ...] = ()
+        self._views: tuple[tuple[NDArray[np.float32], ...], ...] = ((), ())
         self.iterations = 0
         self.updates = np.zeros(n_nets, np.int64)
         """Per learner: samples back-propagated so far (the paper's "NN updates")."""
@@ -103,14 +121,22 @@ class SONQL:
         transition as given is the one kept.
         """
         c = self.config
-        s = c.scale_state(state).astype(np.float32)
-        a = c.scale_action(action).astype(np.float32)
-        s_next = c.scale_state(next_state).astype(np.float32)
-        stored_reward = np.asarray(np.asarray(reward) * c.value_scale, np.float32)
-        k = np.ones(self.n_nets, np.int64) if steps is None else np.asarray(steps, np.int64)
-        key_reward = c.scale_reward(np.asarray(reward) / c.return_weight(k)).astype(np.float32)
+        n = self.n_nets
+        k = np.ones(n, np.int64) if steps is None else np.asarray(steps, np.int64)
+        raw = [np.asarray(x, np.float64) for x in (state, action, reward, next_state)]
+        x, u, r, x_next = raw
+        if x.shape != (n, c.state_dim) or x_next.shape != x.shape:
+            raise ValueError(
+                f"states and next states must be ({n}, {c.state_dim}), "
+                f"got {x.shape} and {x_next.shape}"
+            )
+        if u.shape != (n,) or r.shape != (n,) or k.shape != (n,):
+            raise ValueError(
+                f"actions, rewards and steps must be ({n},), got {u.shape}, {r.shape}, {k.shape}"
+            )
+        s, a, s_next, stored_reward, key_reward = _scaled_sample(x, u, r, x_next, k, self._scaling)
         done = np.asarray(terminal, bool)
-        evicted = np.zeros(self.n_nets, np.int64)
+        evicted = np.zeros(n, np.int64)
         if c.mirror:
             evicted += self._insert(-s, -a, stored_reward, key_reward, -s_next, done, seq, k)
         return evicted + self._insert(s, a, stored_reward, key_reward, s_next, done, seq, k)
@@ -124,14 +150,11 @@ class SONQL:
             td, valid = self._batch_update(n)
         else:
             td, valid = self._sequential_sweep(n)
-        sizes = valid.sum(axis=1)  # the database's sizes: nothing valid lies past the prefix
+        sizes, mean_squared = _td_summary(td, valid)
         self.updates += sizes
         self.iterations += 1
         self._update_average()
-        counts = np.maximum(sizes, 1)
-        return (np.where(valid, td.astype(np.float64) ** 2, 0.0).sum(axis=1) / counts).astype(
-            np.float64
-        )
+        return mean_squared
 
     def finite(self) -> bool:
         """Whether every weight, and its average, is a finite number."""
@@ -151,7 +174,9 @@ class SONQL:
 
     def online_layers(self) -> Layers:
         """The weights as the last update left them."""
-        return unaugment(self.weights)
+        if self.device.type != "cpu":
+            return unaugment(self.weights)
+        return unaugment_arrays(self._numpy_views()[0])
 
     def _database_key(self) -> tuple[int, ...]:
         db = self.db
@@ -191,12 +216,13 @@ class SONQL:
         current = self._arrays_key == self._database_key()
         evicted = self.db.insert(*sample)
         if current and self._arrays["valid"] is self.db.valid:  # not grown
-            db, a, width = self.db, self._arrays, self.db.state_dim
-            at = (np.arange(self.n_nets), db.slots)
-            a["inputs"][*at, :width] = db.state[at]
-            a["inputs"][*at, width] = db.action[at]
-            a["next_inputs"][*at, :width] = db.next_state[at]
-            a["discount"][at] = self._discount(db.terminal[at], db.steps[at])
+            db, a = self.db, self._arrays
+            _write_inputs(
+                db.slots,
+                (db.state, db.action, db.next_state, db.terminal, db.steps),
+                (a["inputs"], a["next_inputs"], a["discount"]),
+                self.config.gamma,
+            )
             self._arrays_key = self._database_key()
         return evicted
 
@@ -300,11 +326,21 @@ class SONQL:
                 for average, w in zip(self.average, self.weights, strict=True):
                     average.lerp_(w, 1.0 - beta)
             return
-        _lerp(
-            tuple(a.numpy().reshape(-1) for a in self.average),
-            tuple(w.numpy().reshape(-1) for w in self.weights),
-            np.float32(1.0 - beta),
-        )
+        weight_views, average_views = self._numpy_views()
+        _lerp(average_views, weight_views, np.float32(1.0 - beta))
+
+    def _numpy_views(self) -> tuple[tuple[NDArray[np.float32], ...], ...]:
+        """The CPU weights and their average as numpy views, built again only when a list
+        or a tensor in it is replaced (as `learning` does on a restore): building them costs
+        more than averaging a few hundred weights."""
+        tensors = (*self.weights, *self.average)
+        if len(self._views_of) != len(tensors) or not all(
+            map(operator.is_, self._views_of, tensors)
+        ):
+            views = tuple(t.numpy() for t in tensors)
+            self._views = (views[: len(self.weights)], views[len(self.weights) :])
+            self._views_of = tensors
+        return self._views
 
 
 @njit(cache=True, fastmath={"contract"})
@@ -313,9 +349,65 @@ def _lerp(averages, weights, weight):  # type: ignore[no-untyped-def]
     and the sum, a fused multiply-add where the CPU has one), without its per-call cost."""
     small = abs(weight) < 0.5
     for k in range(len(averages)):
-        average, w = averages[k], weights[k]
+        average, w = averages[k].reshape(-1), weights[k].reshape(-1)
         for i in range(average.size):
             if small:
                 average[i] = average[i] + weight * (w[i] - average[i])
             else:
                 average[i] = w[i] + (weight - np.float32(1.0)) * (w[i] - average[i])
+
+
+@njit(cache=True)
+def _scaled_sample(state, action, reward, next_state, steps, scaling):  # type: ignore[no-untyped-def]
+    """`observe`'s scaling in one call, the arithmetic of `SONQLConfig.scale_*` and
+    `return_weight` in float64, each result rounded once to float32: the scaled state, action
+    and next state, the stored reward (times `value_scale`) and the distance key's reward."""
+    low, high, a_low, a_high, r_low, r_high, value_scale, gamma = scaling
+    n, width = state.shape
+    s = np.empty((n, width), np.float32)
+    s_next = np.empty((n, width), np.float32)
+    a = np.empty(n, np.float32)
+    stored = np.empty(n, np.float32)
+    key = np.empty(n, np.float32)
+    for t in range(n):
+        for j in range(width):
+            span = high[j] - low[j]
+            s[t, j] = 2.0 * (state[t, j] - low[j]) / span - 1.0
+            s_next[t, j] = 2.0 * (next_state[t, j] - low[j]) / span - 1.0
+        a[t] = 2.0 * (action[t] - a_low) / (a_high - a_low) - 1.0
+        stored[t] = reward[t] * value_scale
+        weight = (1.0 - gamma ** np.float64(steps[t])) / (1.0 - gamma)
+        key[t] = 2.0 * (reward[t] / weight - r_low) / (r_high - r_low) - 1.0
+    return s, a, s_next, stored, key
+
+
+@njit(cache=True)
+def _write_inputs(slot, stored, inputs, gamma):  # type: ignore[no-untyped-def]
+    """The update's arrays (`_database_arrays`) at each row's newly written slot: [s, a] into
+    the inputs, s' into the target inputs, and the discount (γ^steps, 0 where terminal)."""
+    state, action, next_state, terminal, steps = stored
+    inputs, next_inputs, discount = inputs
+    width = state.shape[2]
+    for t in range(slot.size):
+        n = slot[t]
+        inputs[t, n, :width] = state[t, n]
+        inputs[t, n, width] = action[t, n]
+        next_inputs[t, n, :width] = next_state[t, n]
+        discount[t, n] = 0.0 if terminal[t, n] else gamma ** np.float64(steps[t, n])
+
+
+@njit(cache=True)
+def _td_summary(td, valid):  # type: ignore[no-untyped-def]
+    """Per learner: the samples updated (its database's size: nothing valid lies past the
+    prefix) and the mean of their squared TD errors (0 for none), summed in float64."""
+    n_nets, n = valid.shape
+    sizes = np.zeros(n_nets, np.int64)
+    mean_squared = np.zeros(n_nets, np.float64)
+    for t in range(n_nets):
+        total = 0.0
+        for k in range(n):
+            if valid[t, k]:
+                sizes[t] += 1
+                total += np.float64(td[t, k]) ** 2
+        mean_squared[t] = total / max(sizes[t], 1)
+    return sizes, mean_squared

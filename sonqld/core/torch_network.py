@@ -5,8 +5,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from sonqld.core.network import Layers
 
@@ -58,9 +61,13 @@ def augment(layers: Layers, device: torch.device | str = "cpu") -> list[torch.Te
 
 def unaugment(augmented: list[torch.Tensor]) -> Layers:
     """Back to plain batched (W, b) layers (copies)."""
+    return unaugment_arrays([wa.detach().cpu().numpy() for wa in augmented])
+
+
+def unaugment_arrays(augmented: Sequence[NDArray[np.float32]]) -> Layers:
+    """`unaugment` of the augmented layers as numpy arrays (T, in + 1, out)."""
     layers: Layers = []
-    for i, wa in enumerate(augmented):
-        a = wa.detach().cpu().numpy()
+    for i, a in enumerate(augmented):
         if i < len(augmented) - 1:
             a = a[:, :, :-1]
         layers.append((np.ascontiguousarray(np.swapaxes(a[:, :-1], 1, 2)), a[:, -1].copy()))

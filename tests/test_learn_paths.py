@@ -1,0 +1,121 @@
+"""The learning loop's compiled shortcuts give what the plain numpy forms give, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from plant_sim import mountain_car as mc
+from sonqld.core.config import SONQLConfig
+from sonqld.core.database import SampleDatabase
+from sonqld.core.sonql import SONQL, _scaled_sample, _td_summary
+from sonqld.core.torch_network import unaugment
+from sonqld_bench.evaluation import car_steps
+
+CONFIG = SONQLConfig(
+    state_low=(-1.2, -0.07, 3.0),
+    state_high=(0.6, 0.07, 11.5),
+    action_low=-2.0,
+    action_high=3.0,
+    n_actions=5,
+    hidden=(6,),
+    gamma=0.93,
+    density=0.3,
+    value_scale=0.37,
+    mirror=True,
+)
+
+
+def test_observe_scales_as_the_config_does() -> None:
+    rng = np.random.default_rng(1)
+    agent = SONQL(CONFIG, n_nets=8)
+    for _ in range(200):
+        state, next_state = rng.uniform(-20.0, 20.0, (2, 8, 3)) * rng.choice([1e-3, 1.0, 1e3])
+        action, reward = rng.uniform(-3.0, 3.0, (2, 8))
+        steps = rng.integers(1, 40, 8)
+        got = _scaled_sample(state, action, reward, next_state, steps, agent._scaling)
+        want = (
+            CONFIG.scale_state(state).astype(np.float32),
+            CONFIG.scale_action(action).astype(np.float32),
+            CONFIG.scale_state(next_state).astype(np.float32),
+            np.asarray(reward * CONFIG.value_scale, np.float32),
+            CONFIG.scale_reward(reward / CONFIG.return_weight(steps)).astype(np.float32),
+        )
+        for g, w in zip(got, want, strict=True):
+            assert g.tobytes() == w.tobytes()
+
+
+def test_the_update_arrays_follow_every_insert_as_a_rebuild_gives_them() -> None:
+    rng = np.random.default_rng(2)
+    agent = SONQL(CONFIG, n_nets=3)
+    capacity = agent.db.capacity
+    for i in range(1500):
+        agent.observe(
+            rng.uniform(CONFIG.state_low, CONFIG.state_high, (3, 3)),
+            rng.uniform(-2.0, 3.0, 3),
+            rng.uniform(-1.0, 1.0, 3),
+            rng.uniform(CONFIG.state_low, CONFIG.state_high, (3, 3)),
+            rng.random(3) < 0.1,
+            steps=rng.integers(1, 6, 3),
+        )
+        if i % 7 == 0:
+            agent._database_arrays()  # kept current from here on, slot by slot
+    assert agent.db.capacity > capacity  # it grew on the way
+    kept = agent._database_arrays()
+    agent._arrays_key = None
+    rebuilt = agent._database_arrays()
+    valid = rebuilt["valid"]
+    for name in ("inputs", "next_inputs", "reward", "discount"):
+        assert kept[name][valid].tobytes() == rebuilt[name][valid].tobytes(), name
+
+
+def test_the_loss_summary_is_the_numpy_formula() -> None:
+    rng = np.random.default_rng(3)
+    td = rng.normal(0.0, 3.0, (4, 300)).astype(np.float32)
+    valid = rng.random((4, 300)) < 0.7
+    valid[2] = False
+    sizes, mean_squared = _td_summary(td, valid)
+    np.testing.assert_array_equal(sizes, valid.sum(axis=1))
+    want = np.where(valid, td.astype(np.float64) ** 2, 0.0).sum(axis=1) / np.maximum(sizes, 1)
+    np.testing.assert_allclose(mean_squared, want, rtol=1e-13)
+    assert mean_squared[2] == 0.0
+
+
+def test_an_insert_refuses_rows_of_the_wrong_shape() -> None:
+    db = SampleDatabase(2, 2, 0.1)
+    row, rows = np.zeros(2, np.float32), np.zeros((2, 2), np.float32)
+    with pytest.raises(ValueError, match="next_state must be"):
+        db.insert(rows, row, row, row, rows[:1], np.zeros(2, bool))
+    with pytest.raises(ValueError, match="steps must be"):
+        db.insert(rows, row, row, row, rows, np.zeros(2, bool), steps=np.ones(3, np.int64))
+    assert db.sizes().tolist() == [0, 0]
+
+
+def test_replaced_weights_are_the_ones_read_and_averaged() -> None:
+    agent = SONQL(CONFIG.model_copy(update={"averaging": 0.9, "mirror": False}), n_nets=2)
+    agent.observe(np.zeros((2, 3)) + 5.0, np.zeros(2), np.ones(2), np.zeros((2, 3)) + 5.0,
+                  np.zeros(2, bool))  # fmt: skip
+    agent.learn()
+    agent.weights = [w.clone() * 2.0 for w in agent.weights]  # as a restore replaces them
+    agent.average = [a.clone() for a in agent.average]
+    for got, want in zip(agent.online_layers(), unaugment(agent.weights), strict=True):
+        assert all(g.tobytes() == w.tobytes() for g, w in zip(got, want, strict=True))
+    before = [a.clone() for a in agent.average]
+    agent.learn()
+    for average, old, w in zip(agent.average, before, agent.weights, strict=True):
+        torch.testing.assert_close(average, old.lerp(w, 0.1), rtol=0.0, atol=0.0)
+
+
+def test_the_compiled_car_step_is_step_batch() -> None:
+    rng = np.random.default_rng(4)
+    n = 20_000
+    p = rng.uniform(mc.MIN_POSITION, mc.MAX_POSITION, n)
+    v = rng.uniform(-mc.MAX_SPEED, mc.MAX_SPEED, n)
+    p[:50], v[:50] = mc.MIN_POSITION, -mc.MAX_SPEED  # the wall
+    force = rng.choice(np.asarray(mc.ACTIONS), n)
+    next_state, goal = car_steps(np.stack([p, v], axis=1), force)
+    p_next, v_next, reached = mc.step_batch(p, v, force)
+    assert next_state[:, 0].tobytes() == p_next.tobytes()
+    assert next_state[:, 1].tobytes() == v_next.tobytes()
+    np.testing.assert_array_equal(goal, reached)
