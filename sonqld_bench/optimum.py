@@ -21,8 +21,10 @@ steps to the goal, and the task's optimum is their average. Three independent pi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -76,6 +78,8 @@ class OptimumResult:
     """(nodes per axis, 10k average of that grid's policy) for each level of the cascade."""
     lookahead: int
     lb_cells: int
+    """Cells per axis of `lb_table` (1 for `TRIVIAL_BOUND`)."""
+    large_starts: int
     values: NDArray[np.float64]
     """Final value table: interpolated min steps to go on the node grid."""
     lengths_10k: NDArray[np.int64]
@@ -87,6 +91,32 @@ class OptimumResult:
     wall_s: float
     cpu_s: float
     """CPU seconds of this process: the honest figure when the machine is shared."""
+
+    def with_lower_bound(self, lb_table: NDArray[np.uint8]) -> OptimumResult:
+        """The same result with its lower-bound figures taken from `lb_table`
+        (`lower_bound_table`): the benchmark computes the table in another worker meanwhile."""
+        return dataclasses.replace(self, **_lower_bound_fields(lb_table, self.large_starts))
+
+
+TRIVIAL_BOUND = np.ones((1, 1), np.uint8)
+"""The lower-bound table that says one step everywhere: rigorous, and no evidence at all."""
+
+
+def _lower_bound_fields(lb_table: NDArray[np.uint8], large_starts: int) -> dict[str, Any]:
+    """OptimumResult's lower-bound fields from a table, on the 10k fixed and the fresh starts."""
+    p10, v10 = evaluation.fixed_starts(10_000)
+    lb10 = _lower_bounds(lb_table, p10, v10)
+    lb_100k = None
+    if large_starts > 0:
+        p100, v100 = evaluation.fresh_starts(FRESH_SEED, large_starts)
+        lb_100k = float(_lower_bounds(lb_table, p100, v100).mean())
+    return {
+        "lower_bound_10k": float(lb10.mean()),
+        "lower_bound_100k": lb_100k,
+        "lb_cells": lb_table.shape[0],
+        "lower_bounds_10k": lb10,
+        "lb_table": lb_table,
+    }
 
 
 @dataclass
@@ -457,7 +487,8 @@ def compute_optimum(
 
     `large_starts` sizes the second evaluation (the `*_100k` fields, None when 0): tests and
     the quick benchmark shrink or skip it. `every_grid` False scores only the finest grid's
-    policy (`convergence` then has that one entry): the quick benchmark's.
+    policy (`convergence` then has that one entry): the quick benchmark's. `lb_cells` 0 leaves
+    `TRIVIAL_BOUND` for the caller to replace (`with_lower_bound`).
     """
     start = time.perf_counter()
     cpu = time.process_time()
@@ -469,33 +500,33 @@ def compute_optimum(
         lengths = evaluation.episode_lengths(optimum_policy(values, lookahead), p10, v10)
         convergence.append((n, float(lengths.mean())))
     values = tables[-1]
-    lb_table = _cell_lower_bound(lb_cells, lb_cells)
-    lb10 = _lower_bounds(lb_table, p10, v10)
-    mean_100k = std_error = lb_100k = None
+    mean_100k = std_error = None
     if large_starts > 0:
         p100, v100 = evaluation.fresh_starts(FRESH_SEED, large_starts)
         lengths_100k = evaluation.episode_lengths(optimum_policy(values, lookahead), p100, v100)
         mean_100k = float(lengths_100k.mean())
         std_error = float(lengths_100k.std(ddof=1) / np.sqrt(lengths_100k.size))
-        lb_100k = float(_lower_bounds(lb_table, p100, v100).mean())
+    lb_table = lower_bound_table(lb_cells) if lb_cells > 0 else TRIVIAL_BOUND
     return OptimumResult(
         mean_length_10k=float(lengths.mean()),
         mean_length_100k=mean_100k,
         std_error=std_error,
         std_error_10k=float(lengths.std(ddof=1) / np.sqrt(lengths.size)),
-        lower_bound_10k=float(lb10.mean()),
-        lower_bound_100k=lb_100k,
         grid=(values.shape[0], values.shape[1]),
         convergence=convergence,
         lookahead=lookahead,
-        lb_cells=lb_cells,
+        large_starts=large_starts,
         values=values,
         lengths_10k=lengths,
-        lower_bounds_10k=lb10,
-        lb_table=lb_table,
         wall_s=time.perf_counter() - start,
         cpu_s=time.process_time() - cpu,
+        **_lower_bound_fields(lb_table, large_starts),
     )
+
+
+def lower_bound_table(cells: int = LB_CELLS) -> NDArray[np.uint8]:
+    """`_cell_lower_bound` on `cells`² cells: the rigorous lower bound's table."""
+    return _cell_lower_bound(cells, cells)
 
 
 def cross_check(

@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 from sonqld_bench import mountain_car as bench
 from sonqld_bench.figures import plot_learning_curves
-from sonqld_bench.optimum import GRID_SIZES, compute_optimum
+from sonqld_bench.optimum import GRID_SIZES, LB_CELLS, compute_optimum, lower_bound_table
 from sonqld_bench.qlearning import run_qlearning
 
 UPDATE_BUDGET = 8_000_000
@@ -90,14 +90,17 @@ def run_mountain_car(
             summary = run.summary()
             summary["weights"] = bench.save_weights(run, out / "weights", name)
             methods[name] = summary
-        # Both are single-threaded: side by side on the two cores.
+        # Single-threaded tasks (the optimum's two halves, the Q-learning trials, the fixed
+        # policies), shared by the workers as they come free.
         q_task = progress.add_task("qlearning", total=q_trials)
-        o_task = progress.add_task("optimum", total=1)
+        o_task = progress.add_task("optimum", total=2)
+        bound_future = pool.pool.submit(lower_bound_table, LB_CELLS)
         optimum_future = pool.pool.submit(
             compute_optimum,
             sizes=QUICK_GRID_SIZES if quick else GRID_SIZES,
             large_starts=0 if quick else 100_000,
             every_grid=not quick,
+            lb_cells=0,
         )
         q_futures: list[Future[Any]] = [
             pool.pool.submit(run_qlearning, seed + t) for t in range(q_trials)
@@ -108,10 +111,11 @@ def run_mountain_car(
             )
             for name, policy in (("forward", bench.forward_policy), ("random", bench.random_policy))
         }
-        for future in as_completed([optimum_future, *q_futures]):
-            progress.advance(o_task if future is optimum_future else q_task)
+        optimum_futures: list[Future[Any]] = [optimum_future, bound_future]
+        for future in as_completed([*optimum_futures, *q_futures]):
+            progress.advance(o_task if future in optimum_futures else q_task)
         q_runs = [f.result() for f in q_futures]
-        optimum = optimum_future.result()
+        optimum = optimum_future.result().with_lower_bound(bound_future.result())
     q_10k = np.array([r.final_length_10k for r in q_runs])
     q_fresh = np.array([r.final_length_fresh for r in q_runs])
     methods["qlearning"] = {

@@ -151,3 +151,15 @@ def test_the_quick_optimum_scores_only_its_finest_grid() -> None:
     assert [n for n, _ in every.convergence] == [51, 101]
     assert finest.convergence == every.convergence[-1:]
     assert finest.mean_length_10k == every.mean_length_10k
+
+
+def test_a_lower_bound_computed_apart_gives_the_same_result() -> None:
+    whole = optimum.compute_optimum(sizes=(101,), lookahead=1, lb_cells=200, large_starts=500)
+    upper = optimum.compute_optimum(sizes=(101,), lookahead=1, lb_cells=0, large_starts=500)
+    assert upper.lower_bound_10k == upper.lower_bound_100k == 1.0  # the trivial bound meanwhile
+    joined = upper.with_lower_bound(optimum.lower_bound_table(200))
+    for name in ("mean_length_10k", "mean_length_100k", "lower_bound_10k", "lower_bound_100k"):
+        assert getattr(joined, name) == getattr(whole, name), name
+    assert joined.lb_cells == 200
+    np.testing.assert_array_equal(joined.lb_table, whole.lb_table)
+    assert 1.0 < joined.lower_bound_10k <= joined.mean_length_10k
