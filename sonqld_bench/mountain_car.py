@@ -375,17 +375,18 @@ def fixed_policy_summary(
     fresh_episodes: int,
 ) -> dict[str, Any]:
     """The benchmark's row for a policy that ignores the state: `fresh_episodes` fresh starts
-    split over `n_trials` trials (mean, its standard error over them), and the 10k fixed set."""
+    split over `n_trials` trials (mean, its standard error over them), and one run of the 10k
+    fixed set (paired differences need its mean; the forward policy's runs are all alike)."""
     lengths = np.array(
         fixed_policy_lengths(policy, n_trials, seed, fresh_episodes // n_trials, fresh=True)
     )
-    fixed = np.array(fixed_policy_lengths(policy, n_trials, seed))
+    (fixed,) = fixed_policy_lengths(policy, 1, seed)
     return {
         "mean": float(lengths.mean()),
         "std_error": std_error(lengths),
         "std": float(lengths.std()),
         "per_trial": lengths.round(3).tolist(),
-        "fixed_10k": {"mean": float(fixed.mean()), "std": float(fixed.std())},
+        "fixed_10k": {"mean": fixed},
     }
 
 

@@ -335,7 +335,8 @@ def _cell_lower_bound(n_p: int, n_v: int) -> NDArray[np.uint8]:
                         tail += 1
                     continue
                 for x in range(il, ih + 1):
-                    start[x * n_v + jl + 1 : x * n_v + jh + 2] += 1
+                    for y in range(x * n_v + jl + 1, x * n_v + jh + 2):
+                        start[y] += 1
     start = np.cumsum(start)
     fill = start[:-1].copy()
     pred = np.empty(start[n], np.int32)
