@@ -18,14 +18,12 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
 from sonqld.core.batch_kernel import rational_tanh
 from sonqld.core.config import SONQLConfig
 from sonqld.core.network import Layers
-from sonqld.core.torch_network import augment, q_all_actions
 
 Policy = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.int64]]
 """Maps positions and velocities (n,) to action indices (n,) into `mountain_car.ACTIONS`."""
@@ -279,8 +277,13 @@ def greedy_lengths_torch(
 
     All T × E episodes run side by side; finished ones are dropped as they end (each trial's
     running episodes are kept at the front of its row), so the cost follows the episodes still
-    running, not the 200-step bound.
+    running, not the 200-step bound. It imports torch (≈ 1.4 s) only when called: the
+    benchmark's main process, which only schedules, never needs it.
     """
+    import torch
+
+    from sonqld.core.torch_network import augment, q_all_actions
+
     weights = augment(layers)
     n_nets, n_episodes = position.shape
     actions = torch.tensor(config.scale_action(config.actions()), dtype=torch.float32)

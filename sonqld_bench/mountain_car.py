@@ -26,14 +26,12 @@ from typing import Any
 
 import numba
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
 from schemas import Weights, encode
 from sonqld.core import SONQLConfig, epsilon_greedy, q_values
 from sonqld.core.network import select
-from sonqld.core.sonql import SONQL
 from sonqld_bench.evaluation import (
     car_steps,
     episode_lengths,
@@ -163,6 +161,8 @@ def train_sonql(
     Trial i's final policy is scored on `fresh_episodes` starts of
     `fresh_starts((seed, FRESH_STREAM, i))`: seeded, and apart from every stream learning draws.
     """
+    from sonqld.core.sonql import SONQL  # torch: in the workers only (`start_workers`)
+
     start = time.perf_counter()
     agent = SONQL(config, n_nets=n_trials, seed=seed)
     rng = np.random.default_rng([seed, 1])
@@ -239,6 +239,8 @@ _progress_counter: Synchronized[int] | None = None
 
 
 def _init_worker(counter: Synchronized[int]) -> None:
+    import torch
+
     global _progress_counter
     _progress_counter = counter
     torch.set_num_threads(1)
@@ -262,7 +264,7 @@ def _train_chunk(args: tuple[SONQLConfig, int, int, int, int, int]) -> SonqlRun:
 class Workers:
     """Worker processes (spawned, one thread each) with the progress counter they share: a
     benchmark starts them once for all its phases, since each imports torch and numba
-    (≈ 1.5 s of CPU a worker)."""
+    (≈ 1.5 s of CPU a worker). The main process, which only schedules, imports no torch."""
 
     pool: ProcessPoolExecutor
     counter: Synchronized[int]

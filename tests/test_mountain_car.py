@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -168,3 +171,13 @@ def test_one_pool_serves_several_runs_as_their_own_pools_would() -> None:
         alone = bench.train_sonql(config, 2, 60, seed, 30, fresh_episodes=200)
         assert run.final_fresh == alone.final_fresh and run.lengths == alone.lengths
     assert second.fresh_episodes == 200 and sum(steps) == 60
+
+
+def test_the_benchmark_s_main_process_never_imports_torch() -> None:
+    """It only schedules the workers (which import torch, ≈ 1.4 s each) and writes results."""
+    probe = (
+        "import sys, sonqld.cli, sonqld_bench.run; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torch'))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -24,10 +24,14 @@ a constant unit), (trials, in, out).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 from numba import njit
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:  # the tensors come in as arguments: importing this module needs no torch
+    import torch
 
 BLOCK = 64
 """Samples a block: 8 vectors of 8 floats (AVX2), enough independent sums to hide latency."""
@@ -303,7 +307,8 @@ def _batch_step(  # type: ignore[no-untyped-def]
 def supports(weights: list[torch.Tensor]) -> bool:
     """Whether the fused step handles these augmented layers (CPU, float32, contiguous)."""
     return all(
-        w.device.type == "cpu" and w.dtype == torch.float32 and w.is_contiguous() for w in weights
+        w.device.type == "cpu" and w.is_contiguous() and w.numpy().dtype == np.float32
+        for w in weights
     )
 
 
