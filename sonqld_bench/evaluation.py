@@ -247,8 +247,8 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
 @numba.njit(cache=True, inline="always", error_model="numpy")
 def _weighted_sum(out, inputs, weights, bias, n_lanes):  # type: ignore[no-untyped-def]
     """out = bias + Σ_u weights[u] · inputs[u] over the first n_lanes lanes, summed in the order
-    of u, four inputs a pass (`batch_kernel._accumulate`: LLVM cannot keep the row of sums in
-    registers, so each pass takes it through memory once)."""
+    of u, four inputs a pass (LLVM cannot keep the row of sums in registers, so each pass
+    takes it through memory once; `batch_kernel`'s named accumulators are the way round)."""
     for lane in range(n_lanes):
         out[lane] = bias
     width = weights.size

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -12,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from sonqld.core import SONQLConfig, epsilon_greedy, forward_numpy, native, q_values
+from sonqld.core import SONQLConfig, batch_kernel, epsilon_greedy, forward_numpy, q_values
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import init_layers, select
 from sonqld.core.policy import epsilon_greedy_one
@@ -122,37 +119,24 @@ def filled(
     return agent
 
 
-@pytest.fixture
-def no_gcc(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Iterator[None]:
-    """No C compiler (and no library built earlier to find): the fused step runs in numba."""
-    monkeypatch.setenv("CC", "no-such-compiler")
-    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    native.load.cache_clear()
-    yield
-    native.load.cache_clear()
+KERNELS = ["numba", "torch"]
 
 
-KERNELS = ["c", "numba", "torch"]
-
-
-def with_kernel(kernel: str, request: pytest.FixtureRequest) -> bool:
-    """SONQL's `compiled` for `kernel`, with gcc hidden for numba's."""
-    if kernel == "numba":
-        request.getfixturevalue("no_gcc")
-    return kernel != "torch"
+def with_kernel(kernel: str) -> bool:
+    """SONQL's `compiled` for `kernel`."""
+    return kernel == "numba"
 
 
 @pytest.mark.parametrize("td_clip", [None, 1.0], ids=["squared", "huber"])
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("hidden", [(6,), (15, 15)])
 def test_batch_update_is_one_gradient_step_on_the_summed_td_error(
-    hidden: tuple[int, ...], kernel: str, td_clip: float | None, request: pytest.FixtureRequest
+    hidden: tuple[int, ...], kernel: str, td_clip: float | None
 ) -> None:
     """Against autograd: ½ Σ (Q − y)², or with `td_clip` κ the Huber loss of threshold κ."""
     cfg = config(hidden=hidden, density=1e-6, learning_rate=1e-3, td_clip=td_clip)
-    agent = filled(cfg, compiled=with_kernel(kernel, request))
-    assert agent.native == (kernel == "c")
+    agent = filled(cfg, compiled=with_kernel(kernel))
+    assert agent.compiled == (kernel == "numba")
     params = [t.requires_grad_() for layer in to_torch(agent.online_layers()) for t in layer]
     layers = list(zip(params[::2], params[1::2], strict=True))
     db, n = agent.db, agent.db.used
@@ -189,17 +173,14 @@ def test_batch_update_is_one_gradient_step_on_the_summed_td_error(
 
 
 @pytest.mark.parametrize("td_clip", [None, 1.0], ids=["squared", "huber"])
-@pytest.mark.parametrize("kernel", KERNELS[:2])
 @pytest.mark.parametrize("hidden", [(6,), (15, 15), (40, 9), (70,)])
 def test_compiled_batch_step_matches_torch_on_holes_terminals_and_clipped_targets(
-    hidden: tuple[int, ...], kernel: str, td_clip: float | None, request: pytest.FixtureRequest
+    hidden: tuple[int, ...], td_clip: float | None
 ) -> None:
-    """The fused step, the CPU default (in C, or numba where there is no gcc or more than 64
-    units), against the torch step over many iterations: 130 samples (two blocks and a
-    partial one) with evictions leaving holes, terminal samples, targets clipped by an
-    over-estimating output bias, networks whose weights differ; with and without the TD
-    errors clipped in the gradient."""
-    with_kernel(kernel, request)
+    """The fused step (numba), the CPU default, against the torch step over many iterations:
+    130 samples (two blocks and a partial one) with evictions leaving holes, terminal
+    samples, targets clipped by an over-estimating output bias, networks whose weights
+    differ; with and without the TD errors clipped in the gradient."""
     cfg = config(
         hidden=hidden,
         density=0.35,
@@ -210,7 +191,6 @@ def test_compiled_batch_step_matches_torch_on_holes_terminals_and_clipped_target
     )
     compiled, plain = (filled(cfg, n_nets=3, n=130, compiled=c) for c in (True, False))
     assert compiled.compiled and not plain.compiled
-    assert compiled.native == (kernel == "c" and max(hidden) <= native.MAX_UNITS)
     assert (~compiled.db.valid[:, : compiled.db.used]).any(), "no holes to skip"
     for agent in (compiled, plain):
         with torch.no_grad():
@@ -357,51 +337,6 @@ def test_clipped_targets_keep_q_within_what_a_bounded_reward_allows() -> None:
     assert peaks["clipped"] <= 10.5 < peaks["plain"], peaks
 
 
-def test_the_portable_build_matches_torch(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """The build without -march=native or FMAs (the one that gives every CPU the same bits)."""
-    monkeypatch.setenv("SONQLD_NATIVE_PORTABLE", "1")
-    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    native.load.cache_clear()
-    try:
-        assert "-march=native" not in native.flags()
-        cfg = config(hidden=(15, 15), density=0.35, learning_rate=3e-3, td_clip=0.3)
-        compiled, plain = (filled(cfg, n_nets=3, n=130, compiled=c) for c in (True, False))
-        assert compiled.compiled and list(tmp_path.rglob("batch_step-*.so"))
-        for _ in range(20):
-            td = [agent.learn() for agent in (compiled, plain)]
-            np.testing.assert_allclose(td[0], td[1], rtol=1e-4)
-        np.testing.assert_allclose(
-            flat(compiled.online_layers()), flat(plain.online_layers()), atol=2e-5
-        )
-    finally:
-        native.load.cache_clear()
-
-
-def test_without_a_c_compiler_the_batch_step_runs_in_numba(no_gcc: None) -> None:
-    assert native.load() is None
-    agent = filled(config())
-    assert agent.compiled and not agent.native
-    assert np.isfinite(agent.learn()).all()
-
-
-def test_an_unwritable_cache_builds_the_step_for_this_process_only(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
-    """A hardened service (read-only home) still gets the compiled step."""
-    blocked = tmp_path / "a-file-not-a-directory"
-    blocked.write_text("")
-    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(blocked))
-    native.load.cache_clear()
-    try:
-        assert native.load() is not None
-        assert filled(config()).compiled
-        assert not native.cache_dir().exists()
-    finally:
-        native.load.cache_clear()
-
-
 def test_compiled_step_refuses_arrays_it_would_misread() -> None:
     agent = filled(config(), compiled=True)
     a = agent._database_arrays()
@@ -410,9 +345,10 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
     for i, bad in ((2, a["reward"].astype(np.float64)), (0, a["inputs"][:, :, :-1].copy())):
         wrong = [*args[:i], bad, *args[i + 1 :]]
         with pytest.raises(ValueError, match="the compiled step needs a C-contiguous"):
-            native.batch_step(
+            batch_kernel.batch_step(
                 agent.weights,
                 *wrong,
+                agent.db.used,
                 agent.scaled_actions_np,
                 c.target_range,
                 1e-3,
@@ -421,14 +357,12 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
-def test_value_scale_k_shrinks_the_hidden_step_by_k_squared(
-    kernel: str, request: pytest.FixtureRequest
-) -> None:
+def test_value_scale_k_shrinks_the_hidden_step_by_k_squared(kernel: str) -> None:
     """A network learning k·Q, started from the same weights with its output layer times k,
     moves its output layer k times as far (it stays k times the other's) and its hidden
     layer k² times as far: what keeps the tanh units out of saturation."""
     k = 0.1
-    compiled = with_kernel(kernel, request)
+    compiled = with_kernel(kernel)
     plain = filled(config(hidden=(6,), learning_rate=0.05), compiled=compiled)
     scaled = filled(config(hidden=(6,), learning_rate=0.05, value_scale=k), compiled=compiled)
     np.testing.assert_array_equal(scaled.db.reward, k * plain.db.reward.astype(np.float32))

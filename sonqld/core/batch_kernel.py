@@ -1,18 +1,27 @@
-"""The batch SONQL step (`SONQL._step`) fused, in numba: where gcc cannot build `batch_step.c`.
+"""The batch SONQL step (`SONQL._step`) fused, in numba: the CPU's update.
 
-The same algorithm as the C kernel, which it equals to the last bit or two (TD errors within
-an ulp, weights after a step within 3e-8; the gradient sums part in 16 lanes, not 8): each
-trial's valid samples go through targets, forward pass, TD error and back-propagation in
-blocks of BLOCK that stay in L1, unit-major, with the C kernel's rational tanh; the first
-layer's sums over s' are shared by the target's actions. Numba compiles with LLVM for the host CPU
-(no C compiler); its arithmetic is IEEE's, with multiply-adds fused where the CPU has them
-(as gcc's -march=native build). What made LLVM vectorise it (the first version ran 6x slower
-than C): `error_model="numpy"` (else every division checks for zero, and tanh stays
-scalar); every loop over a block's samples runs 16 times or more with a constant count
-(shorter loops that need an overlap check are not vectorised); and the sums of a dense layer
-take four inputs a pass, because LLVM cannot tell that the row of sums and the input rows
-never overlap, so the row goes through memory once per pass instead of staying in registers.
-That last is most of what is left: ≈ 1.25x the C kernel's time (docs/results.md).
+Each trial's valid samples go through targets, forward pass, TD error and back-propagation in
+blocks of BLOCK that stay in L1, unit-major, with a rational tanh; the first layer's sums over
+s' are shared by the target's actions. Numba compiles the one source with LLVM for the host
+CPU (x86-64, aarch64: no C compiler on the host, no architecture's intrinsics) and caches the
+machine code on disk (`NUMBA_CACHE_DIR` for a service). Its arithmetic is IEEE's, with
+multiply-adds fused where the CPU has them; a CPU without FMA rounds those in two steps, and
+its single trials follow the last bits (their statistics do not).
+
+It replaced a C kernel (`batch_step.c`, built with gcc at first use) that it matches bit for
+bit on this project's runs, the weights after 25 trials × 4,000 iterations included, in
+≈ 0.93× its time (docs/results.md). What made LLVM compile it as gcc did the C (a first
+version ran 6× slower, a second 1.2×):
+- `error_model="numpy"` (else every division checks for zero, and tanh stays scalar);
+- every dense layer's sums in 64 named accumulators, one per sample of a block (`_generate`:
+  the functions are written out by code), so they stay in registers across the inputs, as
+  C's 8 vectors did. LLVM cannot keep a row of sums in memory in registers (it cannot tell
+  that the row and the input rows never overlap); 64 scalars it packs into 8 vectors with its
+  SLP vectoriser, which numba leaves off by default: `_with_slp` turns it on while this
+  kernel compiles;
+- SLP does not move a load past a store it cannot tell apart, so every value a row of stores
+  needs is read before the first of them (the errors' 1 − h², h[i] in the gradient sums);
+- the gradient sums in 8 lanes, sample j of a block into lane j mod 8, in C's order.
 
 Same arithmetic as the torch step: targets r + γ·max_a' Q(s', a') clamped to
 [target_low, target_high], TD error Q(s, a) − y on valid samples only, one step of α on
@@ -24,10 +33,16 @@ a constant unit), (trials, in, out).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import contextlib
+import itertools
+import operator
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import njit
+from numba.core import config
+from numba.core.compiler_lock import global_compiler_lock
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:  # the tensors come in as arguments: importing this module needs no torch
@@ -35,9 +50,9 @@ if TYPE_CHECKING:  # the tensors come in as arguments: importing this module nee
 
 BLOCK = 64
 """Samples a block: 8 vectors of 8 floats (AVX2), enough independent sums to hide latency."""
-LANES = 16
-"""Partial sums each gradient element keeps across a trial's blocks: BLOCK / 4, four samples
-a pass through memory, and 16 for the vectoriser (above)."""
+LANES = 8
+"""Partial sums each gradient element keeps across a trial's blocks: lane j sums the samples
+j, j + 8, ..., j + 56 of each block, in that order (the C kernel's vectors')."""
 
 F = np.float32
 TANH_CLAMP = F(7.90531110763549805)
@@ -59,7 +74,7 @@ Q6, Q4, Q2, Q0 = (
 @njit(inline="always", error_model="numpy", fastmath={"contract"})
 def rational_tanh(x):  # type: ignore[no-untyped-def]
     """Eigen's rational minimax tanh (degree 13 over 6), within 3e-7: torch's costs 3.4 ns.
-    The C kernel's, and the greedy evaluation's (`sonqld_bench.evaluation`)."""
+    This kernel's, and the greedy evaluation's (`sonqld_bench.evaluation`)."""
     x = min(max(x, -TANH_CLAMP), TANH_CLAMP)
     x2 = x * x
     p = x2 * P13 + P11
@@ -74,55 +89,48 @@ def rational_tanh(x):  # type: ignore[no-untyped-def]
     return x * p / q
 
 
-@njit(inline="always", error_model="numpy", fastmath={"contract"})
-def _accumulate(out, o, inp, n_in, w):  # type: ignore[no-untyped-def]
-    """out[o] = Σ_i w[i] · inp[i], summed in the order of i, four inputs a pass: the row of sums
-    goes through memory once per four products (LLVM does not know that `out` and `inp` never
-    overlap, so it cannot keep it in registers)."""
-    for k in range(BLOCK):
-        out[o, k] = F(0.0)
-    i = 0
-    while i + 4 <= n_in:
-        w0, w1, w2, w3 = w[i], w[i + 1], w[i + 2], w[i + 3]
-        for k in range(BLOCK):
-            acc = out[o, k] + w0 * inp[i, k]
-            acc += w1 * inp[i + 1, k]
-            acc += w2 * inp[i + 2, k]
-            out[o, k] = acc + w3 * inp[i + 3, k]
-        i += 4
-    for j in range(i, n_in):
-        wv = w[j]
-        for k in range(BLOCK):
-            out[o, k] += wv * inp[j, k]
+def _generate() -> dict[str, Any]:
+    """The inner loops with one named value per sample of a block (or lane of a sum), for
+    LLVM's SLP vectoriser to pack into vector registers:
+
+    - `_sums(out, o, inp, n, w, t, col)`: out[o] = Σ_{j<n} w[t, j, col] · inp[j] (a layer's
+      output o over a block, summed in the order of j);
+    - `_errors(out, o, inp, n, w, t, row, h)`: out[o] = (Σ_{j<n} w[t, row, j] · inp[j]) ·
+      (1 − h[o]²) (the errors of a layer's input o);
+    - `_gradients(g, i, n_learnt, h, d)`: g[i, o] += Σ over the block's 8 vectors of h[i] ·
+      d[o] for o < n_learnt, lane by lane (h[i] read once for every o).
+    """
+    acc = range(BLOCK)
+    sums = ["def _sums(out, o, inp, n, w, t, col):"]
+    sums += [f"    a{k} = F(0.0)" for k in acc]
+    sums += ["    for j in range(n):", "        wj = w[t, j, col]", "        x = inp[j]"]
+    sums += [f"        a{k} += wj * x[{k}]" for k in acc]
+    sums += ["    y = out[o]"]
+    sums += [f"    y[{k}] = a{k}" for k in acc]
+    errors = ["def _errors(out, o, inp, n, w, t, row, h):"]
+    errors += [f"    a{k} = F(0.0)" for k in acc]
+    errors += ["    for j in range(n):", "        wj = w[t, row, j]", "        x = inp[j]"]
+    errors += [f"        a{k} += wj * x[{k}]" for k in acc]
+    errors += ["    g = h[o]"]
+    errors += [f"    b{k} = a{k} * (F(1.0) - g[{k}] * g[{k}])" for k in acc]
+    errors += ["    y = out[o]"]
+    errors += [f"    y[{k}] = b{k}" for k in acc]
+    grads = ["def _gradients(g, i, n_learnt, h, d):", "    x = h[i]", "    gi = g[i]"]
+    grads += [f"    x{k} = x[{k}]" for k in acc]
+    grads += ["    for o in range(n_learnt):", "        y = gi[o]", "        e = d[o]"]
+    grads += [f"        s{j} = y[{j}]" for j in range(LANES)]
+    for v in range(BLOCK // LANES):
+        grads += [f"        s{j} += x{v * LANES + j} * e[{v * LANES + j}]" for j in range(LANES)]
+    grads += [f"        y[{j}] = s{j}" for j in range(LANES)]
+    # defined in this module (numba's cache finds a function's globals by its module's name)
+    namespace: dict[str, Any] = {"__name__": __name__, "F": F}
+    exec("\n\n".join("\n".join(f) for f in (sums, errors, grads)) + "\n", namespace)
+    jit = njit(inline="always", error_model="numpy", fastmath={"contract"})
+    return {name: jit(namespace[name]) for name in ("_sums", "_errors", "_gradients")}
 
 
-@njit(inline="always", error_model="numpy", fastmath={"contract"})
-def _accumulate2(out, o, inp, n_in, wa, wb):  # type: ignore[no-untyped-def]
-    """`_accumulate` of rows o (weights wa) and o + 1 (wb) at once: each input row loaded once
-    for both (the same sums, bit for bit)."""
-    for k in range(BLOCK):
-        out[o, k] = F(0.0)
-        out[o + 1, k] = F(0.0)
-    i = 0
-    while i + 4 <= n_in:
-        a0, a1, a2, a3 = wa[i], wa[i + 1], wa[i + 2], wa[i + 3]
-        b0, b1, b2, b3 = wb[i], wb[i + 1], wb[i + 2], wb[i + 3]
-        for k in range(BLOCK):
-            x0, x1, x2, x3 = inp[i, k], inp[i + 1, k], inp[i + 2, k], inp[i + 3, k]
-            acc = out[o, k] + a0 * x0
-            acc += a1 * x1
-            acc += a2 * x2
-            out[o, k] = acc + a3 * x3
-            acc = out[o + 1, k] + b0 * x0
-            acc += b1 * x1
-            acc += b2 * x2
-            out[o + 1, k] = acc + b3 * x3
-        i += 4
-    for j in range(i, n_in):
-        a, b = wa[j], wb[j]
-        for k in range(BLOCK):
-            out[o, k] += a * inp[j, k]
-            out[o + 1, k] += b * inp[j, k]
+_generated = _generate()
+_sums, _errors, _gradients = (_generated[n] for n in ("_sums", "_errors", "_gradients"))
 
 
 @njit(inline="always", error_model="numpy", fastmath={"contract"})
@@ -130,17 +138,12 @@ def _dense(w, t, n_in, n_out, inp, out, hidden):  # type: ignore[no-untyped-def]
     """out[o] = Σ_i w[t, i, o] · inp[i] for a block; a hidden layer applies tanh and sets its
     last unit, the constant one, to exactly 1."""
     n_computed = n_out - 1 if hidden else n_out
-    o = 0
-    while o + 2 <= n_computed:
-        _accumulate2(out, o, inp, n_in, w[t, :, o], w[t, :, o + 1])
-        o += 2
-    if o < n_computed:
-        _accumulate(out, o, inp, n_in, w[t, :, o])
+    for o in range(n_computed):
+        _sums(out, o, inp, n_in, w, t, o)
     if hidden:
         for o in range(n_computed):
             for k in range(BLOCK):
                 out[o, k] = rational_tanh(out[o, k])
-    if hidden:
         for k in range(BLOCK):
             out[n_out - 1, k] = F(1.0)
 
@@ -152,12 +155,6 @@ def _forward(weights, t, act, first):  # type: ignore[no-untyped-def]
     for layer in range(first, n_layers):
         w = weights[layer]
         _dense(w, t, w.shape[1], w.shape[2], act[layer], act[layer + 1], layer < n_layers - 1)
-
-
-@njit(error_model="numpy")
-def _discounted(best, discount):  # type: ignore[no-untyped-def]
-    """γ·best rounded before the reward is added (no fused multiply-add), as torch does."""
-    return best * discount
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
@@ -221,7 +218,7 @@ def _batch_step(  # type: ignore[no-untyped-def]
             first = weights[0]
             n_first = first.shape[2] - 1 if n_layers > 1 else first.shape[2]
             for o in range(n_first):
-                _accumulate(state_part, o, x, state_width, first[t, :, o])
+                _sums(state_part, o, x, state_width, first, t, o)
             for a in range(scaled_actions.size):
                 action, h = scaled_actions[a], act[1]
                 for o in range(n_first):
@@ -238,9 +235,13 @@ def _batch_step(  # type: ignore[no-untyped-def]
                 q = act[n_layers, 0]
                 for k in range(BLOCK):
                     best[k] = q[k] if a == 0 else max(best[k], q[k])
+            # γ·best rounded before the reward is added, as torch does: the product and the
+            # sum in loops of their own (LLVM fuses a multiply and an add into one rounding
+            # within one block of code, even where the multiply's function has no fastmath)
             for k in range(count):
-                s = rows[k]
-                y = _discounted(best[k], discount[t, s]) + reward[t, s]
+                target[k] = best[k] * discount[t, rows[k]]
+            for k in range(count):
+                y = target[k] + reward[t, rows[k]]
                 target[k] = min(max(y, target_low), target_high)
             for k in range(count, BLOCK):
                 target[k] = F(0.0)
@@ -272,24 +273,12 @@ def _batch_step(  # type: ignore[no-untyped-def]
                 g = grad[offsets[layer] : offsets[layer + 1]].reshape((n_in, n_out, LANES))
                 n_learnt = n_out - 1 if layer < n_layers - 1 else n_out  # not the constant unit
                 for i in range(n_in):
-                    for o in range(n_learnt):
-                        for j in range(LANES):
-                            acc = g[i, o, j] + h[i, j] * d[o, j]
-                            acc += h[i, LANES + j] * d[o, LANES + j]
-                            acc += h[i, 2 * LANES + j] * d[o, 2 * LANES + j]
-                            g[i, o, j] = acc + h[i, 3 * LANES + j] * d[o, 3 * LANES + j]
+                    _gradients(g, i, n_learnt, h, d)
                 if layer > 0:
                     # the errors of the layer below; its constant unit's is zero (1 − 1²)
                     back, n_units = delta[1 - cur], n_in - 1
-                    i = 0
-                    while i + 2 <= n_units:
-                        _accumulate2(back, i, d, n_out, w[t, i], w[t, i + 1])
-                        i += 2
-                    if i < n_units:
-                        _accumulate(back, i, d, n_out, w[t, i])
                     for i in range(n_units):
-                        for k in range(BLOCK):
-                            back[i, k] *= F(1.0) - h[i, k] * h[i, k]
+                        _errors(back, i, d, n_out, w, t, i, h)
                     for k in range(BLOCK):
                         back[n_units, k] = F(0.0)
                     cur = 1 - cur
@@ -302,6 +291,28 @@ def _batch_step(  # type: ignore[no-untyped-def]
                     for j in range(LANES):
                         s += g[i, o, j]
                     w[t, i, o] -= learning_rate * s
+
+
+@contextlib.contextmanager
+def _with_slp() -> Iterator[None]:
+    """LLVM's SLP vectoriser on for what numba compiles meanwhile (numba reads the setting as
+    it builds each pass pipeline, and keeps a value set here until a NUMBA_ variable changes);
+    under numba's compiler lock, so no other thread's compilation sees it."""
+    with global_compiler_lock:
+        before = config.SLP_VECTORIZE  # type: ignore[attr-defined]
+        config.SLP_VECTORIZE = 1  # type: ignore[attr-defined]
+        try:
+            yield
+        finally:
+            config.SLP_VECTORIZE = before  # type: ignore[attr-defined]
+
+
+_compiled: set[tuple[object, ...]] = set()
+"""The argument kinds `_batch_step` was called with (and so compiled or loaded for) under
+`_with_slp`: any other kind compiles there on its first call."""
+_last_arrays: tuple[object, ...] = ()
+"""The arrays of the last call, whose kind is in `_compiled`: a learner steps the same arrays
+every iteration, and telling their kind costs more than the check by identity."""
 
 
 def supports(weights: list[torch.Tensor]) -> bool:
@@ -330,7 +341,7 @@ def batch_step(
     (T, n_samples), zero where not valid, unclipped (`error_bound` bounds them in the gradient
     only)."""
     td = np.zeros(valid.shape, np.float32)
-    _batch_step(
+    arguments = (
         tuple(w.numpy() for w in weights),
         inputs,
         next_inputs,
@@ -345,4 +356,51 @@ def batch_step(
         np.float32(error_bound),
         td,
     )
+    global _last_arrays
+    arrays = (*weights, *arguments[1:6], scaled_actions)
+    if len(arrays) == len(_last_arrays) and all(map(operator.is_, arrays, _last_arrays)):
+        _batch_step(*arguments)
+        return td[:, :n_samples]
+    _check(arguments[0], *arguments[1:6])
+    views = (*arguments[0], *arguments[1:6], scaled_actions)
+    kind = (
+        len(weights),
+        *((a.dtype, a.ndim, a.flags.c_contiguous, a.flags.writeable) for a in views),
+    )
+    with contextlib.nullcontext() if kind in _compiled else _with_slp():
+        _batch_step(*arguments)
+    _compiled.add(kind)
+    _last_arrays = arrays
     return td[:, :n_samples]
+
+
+def _check(
+    weights: tuple[NDArray[np.float32], ...],
+    inputs: NDArray[np.float32],
+    next_inputs: NDArray[np.float32],
+    reward: NDArray[np.float32],
+    discount: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+) -> None:
+    """Refuse arrays the kernel would misread: it checks no bounds (numba's default)."""
+    n_nets, capacity = valid.shape
+    width = weights[0].shape[1]  # [s, a, 1]
+    expected = {
+        "inputs": (inputs, np.float32, (n_nets, capacity, width)),
+        "next_inputs": (next_inputs, np.float32, (n_nets, capacity, width - 1)),
+        "reward": (reward, np.float32, (n_nets, capacity)),
+        "discount": (discount, np.float32, (n_nets, capacity)),
+        "valid": (valid, np.bool_, (n_nets, capacity)),
+    }
+    for name, (a, dtype, shape) in expected.items():
+        if a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
+            raise ValueError(
+                f"{name}: the compiled step needs a C-contiguous {np.dtype(dtype)} array "
+                f"{shape}, got {a.dtype} {a.shape}"
+            )
+    chained = all(a.shape[2] == b.shape[1] for a, b in itertools.pairwise(weights))
+    if not chained or weights[-1].shape[2] != 1 or {w.shape[0] for w in weights} != {n_nets}:
+        raise ValueError(
+            f"the compiled step needs chained layers for {n_nets} nets ending in one output, "
+            f"got {[w.shape for w in weights]}"
+        )

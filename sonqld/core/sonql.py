@@ -31,7 +31,7 @@ import torch
 from numba import njit
 from numpy.typing import NDArray
 
-from sonqld.core import batch_kernel, native
+from sonqld.core import batch_kernel
 from sonqld.core.config import SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, init_layers
@@ -59,9 +59,8 @@ class SONQL:
         device: torch.device | str = "cpu",
         compiled: bool | None = None,
     ) -> None:
-        """`compiled`: run the batch step fused, in C (`native`) where gcc builds it, else in
-        numba (`batch_kernel`); None chooses it wherever it runs (the CPU), False keeps the
-        torch step."""
+        """`compiled`: run the batch step fused, in numba (`batch_kernel`); None chooses it
+        wherever it runs (the CPU), False keeps the torch step (a GPU's)."""
         self.config = config
         self.n_nets = n_nets
         self.device = torch.device(device)
@@ -91,8 +90,6 @@ class SONQL:
         if compiled and not can_compile:
             raise ValueError("the compiled batch step needs update='batch' and the CPU")
         self.compiled = can_compile if compiled is None else compiled
-        self.native = self.compiled and native.supports(self.weights)  # the first ask builds it
-        """Whether the fused step runs in C (else in numba, as fast within ≈ 25 %)."""
         self._arrays: dict[str, NDArray[Any]] = {}
         self._arrays_key: tuple[int, ...] | None = None
         """`_database_key()` when `_arrays` were last current."""
@@ -239,13 +236,8 @@ class SONQL:
             a, c = self._database_arrays(), self.config
             arrays = (a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"])
             bounds = (c.target_range, c.learning_rate, c.error_bound)
-            if self.native:
-                td = native.batch_step(self.weights, *arrays, self.scaled_actions_np, *bounds)
-            else:
-                td = batch_kernel.batch_step(
-                    self.weights, *arrays, n, self.scaled_actions_np, *bounds
-                )
-            return td[:, :n], a["valid"][:, :n]
+            td = batch_kernel.batch_step(self.weights, *arrays, n, self.scaled_actions_np, *bounds)
+            return td, a["valid"][:, :n]
         batch = self._database_tensors(n)
         td_t = self._step(
             batch["inputs"],
