@@ -61,7 +61,7 @@ from schemas import (
 from sonqld import admin, bus, identity
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
-from sonqld.core import LearningSettings, SONQLConfig
+from sonqld.core import LearningSettings, SONQLConfig, batch_kernel
 from sonqld.core.returns import NStepFolder
 from sonqld.identity import Follower, Gate, source_of
 from sonqld.learning import Feed, StreamLearner, pool_key, stream_seed
@@ -612,6 +612,19 @@ class Learner:
             log.warning("rejected samples: %s", self.rejections.snapshot())
 
 
+def warm_kernels(cfg: AppConfig) -> None:
+    """Compile the CPU's fused step for the networks the config's DOFs learn, or load it from
+    numba's cache, before the learner announces itself: the first compile on a machine takes
+    ≈ 17 s a layer count, and a lock-step daemon waits only seconds for weights."""
+    if cfg.learner.device != "cpu":
+        return
+    settings = [dof.learning for dof in cfg.dofs.values()] or [LearningSettings()]
+    for n_layers in sorted({len(s.hidden) + 1 for s in settings if s.update == "batch"}):
+        t = time.monotonic()
+        batch_kernel.warm(n_layers)
+        log.info("the batch step for %d layers ready in %.1f s", n_layers, time.monotonic() - t)
+
+
 def same_learning(a: SONQLConfig, b: SONQLConfig) -> bool:
     """Whether two specs learn the same: all but ε, which only the daemon acts on."""
     return a.model_copy(update={"epsilon": b.epsilon}) == b
@@ -696,6 +709,7 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
             else "sonql/*/*/*/admin/*",
             learner.on_query,
         )
+        warm_kernels(cfg)
         mode = cfg.learner.sweeps_per_sample
         log.info(
             "learner up on %s (%s, %s)",

@@ -362,16 +362,41 @@ def batch_step(
         _batch_step(*arguments)
         return td[:, :n_samples]
     _check(arguments[0], *arguments[1:6])
-    views = (*arguments[0], *arguments[1:6], scaled_actions)
+    _run(arguments)
+    _last_arrays = arrays
+    return td[:, :n_samples]
+
+
+def _run(arguments: tuple[Any, ...]) -> None:
+    """`_batch_step` on checked arguments, compiled under `_with_slp` for a new kind."""
+    views = (*arguments[0], *arguments[1:6], arguments[7])
     kind = (
-        len(weights),
+        len(arguments[0]),
         *((a.dtype, a.ndim, a.flags.c_contiguous, a.flags.writeable) for a in views),
     )
     with contextlib.nullcontext() if kind in _compiled else _with_slp():
         _batch_step(*arguments)
     _compiled.add(kind)
-    _last_arrays = arrays
-    return td[:, :n_samples]
+
+
+def warm(n_layers: int) -> None:
+    """Compile the step for networks of `n_layers` layers, or load it from numba's cache: the
+    first compile on a machine takes ≈ 17 s, which a learner spends before it announces
+    itself (a lock-step daemon waits only seconds for weights)."""
+    weights = tuple(np.zeros((1, 3, 3 if i < n_layers - 1 else 1), F) for i in range(n_layers))
+    samples = np.zeros((1, 1, 3), F), np.zeros((1, 1, 2), F), np.zeros((1, 1), F)
+    _run(
+        (
+            weights,
+            *samples,
+            np.zeros((1, 1), F),
+            np.zeros((1, 1), np.bool_),
+            1,
+            np.zeros(1, F),
+            *(F(0.0),) * 4,
+            np.zeros((1, 1), F),
+        )
+    )
 
 
 def _check(
