@@ -15,13 +15,31 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
-from sonqld.core.batch_kernel import rational_tanh
+from sonqld.core.batch_kernel import (
+    P1,
+    P3,
+    P5,
+    P7,
+    P9,
+    P11,
+    P13,
+    Q0,
+    Q2,
+    Q4,
+    Q6,
+    TANH_CLAMP,
+    _with_slp,
+)
 from sonqld.core.config import SONQLConfig
 from sonqld.core.network import Layers
 
@@ -121,7 +139,8 @@ def greedy_lengths(
     wo, bo = layers[-1]
     actions = config.scale_action(config.actions()).astype(np.float32)
     lengths = np.empty(position.shape, np.int64)
-    _greedy_kernel(actions.size)(
+    _run_kernel(
+        actions.size,
         np.ascontiguousarray(w1, np.float32),
         np.ascontiguousarray(b1, np.float32),
         wh,
@@ -140,18 +159,75 @@ def greedy_lengths(
 
 
 LANES = 64
-"""Episodes the kernel advances side by side per network (its innermost loops run over them,
-or over every action's copy of them, n_actions × LANES)."""
+"""Episodes the kernel advances side by side per network (its innermost loops run over them)."""
+
+TANH_WIDTH = 32
+"""Floats `_tanh_block` takes at a time: four AVX2 vectors, whose four chains of dependent
+operations the CPU runs interleaved (a loop of tanh that LLVM vectorises runs one vector at a
+time: ≈ 1.7x slower). A divisor of LANES, so that blocks tile every layer."""
+
+
+@intrinsic
+def _tanh_block(typingctx, array, start):  # type: ignore[no-untyped-def]
+    """array.flat[start : start + TANH_WIDTH] = rational_tanh(...) in place (a C-contiguous
+    float32 array): `rational_tanh`'s operations in its order, plain IEEE (no fused
+    multiply-adds), as LLVM vector instructions TANH_WIDTH floats wide. numba's on-disk cache
+    does not see an edit here (nor in `_lane_sums`): clear this file's __pycache__ after one."""
+    if not (isinstance(array, types.Array) and array.dtype == types.float32):
+        return None
+    if not isinstance(start, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        vector = ir.VectorType(ir.FloatType(), TANH_WIDTH)
+
+        def splat(c: np.float32) -> ir.Constant:
+            return ir.Constant(vector, [float(c)] * TANH_WIDTH)
+
+        pointer = builder.bitcast(builder.gep(data, [args[1]]), vector.as_pointer())
+        x = builder.load(pointer, align=4)
+        low, high = splat(-TANH_CLAMP), splat(TANH_CLAMP)
+        x = builder.select(builder.fcmp_ordered(">", low, x), low, x)  # max(x, -clamp)
+        x = builder.select(builder.fcmp_ordered("<", high, x), high, x)  # min(x, clamp)
+        x2 = builder.fmul(x, x)
+        p = builder.fadd(builder.fmul(x2, splat(P13)), splat(P11))
+        for c in (P9, P7, P5, P3, P1):
+            p = builder.fadd(builder.fmul(p, x2), splat(c))
+        q = builder.fadd(builder.fmul(x2, splat(Q6)), splat(Q4))
+        for c in (Q2, Q0):
+            q = builder.fadd(builder.fmul(q, x2), splat(c))
+        builder.store(builder.fdiv(builder.fmul(x, p), q), pointer, align=4)
+        return context.get_dummy_value()
+
+    return types.void(array, start), codegen
+
+
+def _generate_lane_sums() -> Callable[..., None]:
+    """`_lane_sums(out, inputs, weights, bias, n)`: out[e] = bias + Σ_{u<n} weights[u] ·
+    inputs[u, e] for the LANES lanes e, summed in the order of u, in one named accumulator a
+    lane (as `batch_kernel._generate`'s): LLVM keeps them in registers across the inputs and
+    its SLP vectoriser packs them into vectors (a row of sums in memory it cannot keep in
+    registers: it cannot tell that the row and the inputs never overlap)."""
+    code = ["def _lane_sums(out, inputs, weights, bias, n):"]
+    code += [f"    a{e} = bias" for e in range(LANES)]
+    code += ["    for u in range(n):", "        w = weights[u]", "        x = inputs[u]"]
+    code += [f"        a{e} += w * x[{e}]" for e in range(LANES)]
+    code += [f"    out[{e}] = a{e}" for e in range(LANES)]
+    namespace: dict[str, Any] = {"__name__": __name__}
+    exec("\n".join(code) + "\n", namespace)
+    return numba.njit(inline="always", error_model="numpy")(namespace["_lane_sums"])
+
+
+_lane_sums = _generate_lane_sums()
 
 
 @functools.cache
 def _greedy_kernel(n_actions: int) -> Callable[..., None]:
     """The kernel for `n_actions` actions (compiled once per count, cached on disk as numba
-    caches any function). The hidden and output layers run on every action's copy of the
-    lanes in one pass, n_actions × LANES long: LLVM vectorises a loop only where its count is a
-    constant, and one pass loads each weight once for all actions (≈ 1.25x faster than a pass
-    per action, bit for bit the same sums)."""
-    wide = n_actions * LANES
+    caches any function; `_run_kernel` compiles it). Each layer's pre-activations for every
+    action's copy of the lanes, h[a, u, e] (unit u of lane e under action a), then tanh on
+    all of them, TANH_WIDTH at a time."""
 
     @numba.njit(cache=True, error_model="numpy")
     def kernel(
@@ -170,9 +246,8 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
         lengths: NDArray[np.int64],
     ) -> None:
         """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
-        takes the next start, so the lanes stay full until the starts run out. In the layers'
-        passes, lane a·LANES + e holds lane e's state under action a. Plain IEEE arithmetic (no
-        fastmath), so the Q values do not depend on the CPU."""
+        takes the next start, so the lanes stay full until the starts run out. Plain IEEE
+        arithmetic (no fastmath), so the Q values do not depend on the CPU."""
         n_nets, n_episodes = position.shape
         n_hidden, width = wh.shape[1], w1.shape[1]
         p = np.zeros(LANES)
@@ -182,9 +257,9 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
         s0 = np.zeros(LANES, np.float32)
         s1 = np.zeros(LANES, np.float32)
         state_part = np.zeros((width, LANES), np.float32)
-        h = np.zeros((width, wide), np.float32)
-        h_next = np.zeros((width, wide), np.float32)
-        q = np.zeros(wide, np.float32)
+        h = np.zeros((n_actions, width, LANES), np.float32)
+        h_next = np.zeros((n_actions, width, LANES), np.float32)
+        q = np.zeros((n_actions, LANES), np.float32)
         span0, span1 = state_high[0] - state_low[0], state_high[1] - state_low[1]
         for t in range(n_nets):
             next_start = 0
@@ -212,21 +287,25 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
                     for u in range(width):
                         c = b1[t, u] + actions[a] * w1[t, u, 2]
                         for lane in range(LANES):
-                            h[u, a * LANES + lane] = rational_tanh(state_part[u, lane] + c)
+                            h[a, u, lane] = state_part[u, lane] + c
+                for i in range(0, h.size, TANH_WIDTH):
+                    _tanh_block(h, i)  # type: ignore[call-arg]
                 for k in range(n_hidden):
-                    for o in range(width):
-                        _weighted_sum(h_next[o], h, wh[t, k, o], bh[t, k, o], wide)
-                        for lane in range(wide):
-                            h_next[o, lane] = rational_tanh(h_next[o, lane])
+                    for a in range(n_actions):
+                        for o in range(width):
+                            _lane_sums(h_next[a, o], h[a], wh[t, k, o], bh[t, k, o], width)
+                    for i in range(0, h_next.size, TANH_WIDTH):
+                        _tanh_block(h_next, i)  # type: ignore[call-arg]
                     h, h_next = h_next, h
-                _weighted_sum(q, h, wo[t], bo[t], wide)
+                for a in range(n_actions):
+                    _lane_sums(q[a], h[a], wo[t], bo[t], width)
                 for lane in range(LANES):
                     if episode[lane] < 0:
                         continue
-                    best, best_q = 0, q[lane]  # the first of equal maxima, as argmax
+                    best, best_q = 0, q[0, lane]  # the first of equal maxima, as argmax
                     for a in range(1, n_actions):
-                        if q[a * LANES + lane] > best_q:
-                            best, best_q = a, q[a * LANES + lane]
+                        if q[a, lane] > best_q:
+                            best, best_q = a, q[a, lane]
                     x, speed = car_step(p[lane], v[lane], forces[best])
                     steps[lane] += 1
                     if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
@@ -244,27 +323,22 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
     return kernel
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _weighted_sum(out, inputs, weights, bias, n_lanes):  # type: ignore[no-untyped-def]
-    """out = bias + Σ_u weights[u] · inputs[u] over the first n_lanes lanes, summed in the order
-    of u, four inputs a pass (LLVM cannot keep the row of sums in registers, so each pass
-    takes it through memory once; `batch_kernel`'s named accumulators are the way round)."""
-    for lane in range(n_lanes):
-        out[lane] = bias
-    width = weights.size
-    u = 0
-    while u + 4 <= width:
-        w0, w1, w2, w3 = weights[u], weights[u + 1], weights[u + 2], weights[u + 3]
-        for lane in range(n_lanes):
-            acc = out[lane] + w0 * inputs[u, lane]
-            acc += w1 * inputs[u + 1, lane]
-            acc += w2 * inputs[u + 2, lane]
-            out[lane] = acc + w3 * inputs[u + 3, lane]
-        u += 4
-    for j in range(u, width):
-        w = weights[j]
-        for lane in range(n_lanes):
-            out[lane] += w * inputs[j, lane]
+_compiled: set[tuple[object, ...]] = set()
+"""The kinds of argument `_greedy_kernel`'s kernels were compiled (or loaded) for under
+`_with_slp`."""
+
+
+def _run_kernel(n_actions: int, *arguments: object) -> None:
+    """The kernel for `n_actions` on `arguments`, compiled with LLVM's SLP vectoriser on
+    (`batch_kernel._with_slp`: it packs `_lane_sums`' accumulators; ≈ 3x slower without)
+    before its first call with their types."""
+    kernel: Any = _greedy_kernel(n_actions)  # a numba dispatcher
+    kind = (n_actions, *(numba.typeof(a) for a in arguments))
+    if kind not in _compiled:
+        with _with_slp():
+            kernel.compile(kind[1:])
+        _compiled.add(kind)
+    kernel(*arguments)
 
 
 def greedy_lengths_torch(

@@ -95,6 +95,34 @@ def test_greedy_kernel_matches_the_torch_evaluation() -> None:
             assert abs(kernel.mean() - reference.mean()) < 0.2
 
 
+def test_the_kernels_wide_tanh_is_rational_tanh_bit_for_bit() -> None:
+    """`_tanh_block` (LLVM vector instructions) against `rational_tanh` (numba's scalar code)
+    on values across the clamp, zeros and tiny ones."""
+    import numba
+
+    from sonqld.core.batch_kernel import rational_tanh
+    from sonqld_bench.evaluation import TANH_WIDTH, _tanh_block
+
+    @numba.njit
+    def wide(x):  # type: ignore[no-untyped-def]
+        y = x.copy()
+        for i in range(0, y.size, TANH_WIDTH):
+            _tanh_block(y, i)
+        return y
+
+    @numba.njit
+    def scalar(x):  # type: ignore[no-untyped-def]
+        y = np.empty_like(x)
+        for i in range(x.size):
+            y[i] = rational_tanh(x[i])
+        return y
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(0, 3, 4000), [0.0, -0.0, 1e-30, -1e-30, 7.9, -7.9, 50, -50]])
+    x = np.resize(x, -(-x.size // TANH_WIDTH) * TANH_WIDTH).astype(np.float32)
+    np.testing.assert_array_equal(wide(x).view(np.int32), scalar(x).view(np.int32))
+
+
 def test_more_actions_than_the_car_has_forces_is_an_error() -> None:
     cfg = bench.MOUNTAIN_CAR.model_copy(update={"n_actions": 5})
     layers = init_layers(cfg.layer_sizes, np.random.default_rng(0), n_nets=1)
