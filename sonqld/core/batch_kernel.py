@@ -74,7 +74,7 @@ Q6, Q4, Q2, Q0 = (
 @njit(inline="always", error_model="numpy", fastmath={"contract"})
 def rational_tanh(x):  # type: ignore[no-untyped-def]
     """Eigen's rational minimax tanh (degree 13 over 6), within 3e-7: torch's costs 3.4 ns.
-    This kernel's, and the greedy evaluation's (`sonqld_bench.evaluation`)."""
+    This kernel's; the greedy evaluation runs its operations 32 wide (`evaluation._tanh_block`)."""
     x = min(max(x, -TANH_CLAMP), TANH_CLAMP)
     x2 = x * x
     p = x2 * P13 + P11
