@@ -61,7 +61,7 @@ from schemas import (
 from sonqld import admin, bus, identity
 from sonqld.appconfig import AppConfig, live_update
 from sonqld.checkpoint import CheckpointStore, NoValidCheckpointError
-from sonqld.core import LearningSettings, SONQLConfig, batch_kernel
+from sonqld.core import LearningSettings, SONQLConfig, sonql
 from sonqld.core.returns import NStepFolder
 from sonqld.identity import Follower, Gate, source_of
 from sonqld.learning import Feed, StreamLearner, pool_key, stream_seed
@@ -613,16 +613,16 @@ class Learner:
 
 
 def warm_kernels(cfg: AppConfig) -> None:
-    """Compile the CPU's fused step for the networks the config's DOFs learn, or load it from
-    numba's cache, before the learner announces itself: the first compile on a machine takes
-    ≈ 17 s a layer count, and a lock-step daemon waits only seconds for weights."""
+    """`sonql.warm` for the depths of the networks the config's DOFs name (the default's for a
+    learner-only config) before the learner announces itself. Streams learn what their
+    daemons' specs say: a depth not named here compiles at its first sample."""
     if cfg.learner.device != "cpu":
         return
     settings = [dof.learning for dof in cfg.dofs.values()] or [LearningSettings()]
-    for n_layers in sorted({len(s.hidden) + 1 for s in settings if s.update == "batch"}):
+    for depth in sorted({len(s.hidden) for s in settings if s.update == "batch"}):
         t = time.monotonic()
-        batch_kernel.warm(n_layers)
-        log.info("the batch step for %d layers ready in %.1f s", n_layers, time.monotonic() - t)
+        sonql.warm(depth)
+        log.info("the update for %d hidden layers ready in %.1f s", depth, time.monotonic() - t)
 
 
 def same_learning(a: SONQLConfig, b: SONQLConfig) -> bool:

@@ -165,15 +165,20 @@ TANH_WIDTH = 32
 """Floats `_tanh_block` takes at a time: four AVX2 vectors, whose four chains of dependent
 operations the CPU runs interleaved (a loop of tanh that LLVM vectorises runs one vector at a
 time: ≈ 1.7x slower). A divisor of LANES, so that blocks tile every layer."""
+assert LANES % TANH_WIDTH == 0, "the kernel's blocks of tanh tile every layer's lanes"
 
 
 @intrinsic
 def _tanh_block(typingctx, array, start):  # type: ignore[no-untyped-def]
     """array.flat[start : start + TANH_WIDTH] = rational_tanh(...) in place (a C-contiguous
     float32 array): `rational_tanh`'s operations in its order, plain IEEE (no fused
-    multiply-adds), as LLVM vector instructions TANH_WIDTH floats wide. numba's on-disk cache
-    does not see an edit here (nor in `_lane_sums`): clear this file's __pycache__ after one."""
-    if not (isinstance(array, types.Array) and array.dtype == types.float32):
+    multiply-adds), as LLVM vector instructions TANH_WIDTH floats wide. No bounds are checked:
+    the callers step `start` by TANH_WIDTH over arrays whose size it divides. numba's on-disk
+    cache does not see an edit to `batch_kernel`'s constants, baked in here: clear this file's
+    __pycache__ after one."""
+    if not (
+        isinstance(array, types.Array) and array.dtype == types.float32 and array.layout == "C"
+    ):
         return None
     if not isinstance(start, types.Integer):
         return None

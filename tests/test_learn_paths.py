@@ -119,3 +119,69 @@ def test_the_compiled_car_step_is_step_batch() -> None:
     assert next_state[:, 0].tobytes() == p_next.tobytes()
     assert next_state[:, 1].tobytes() == v_next.tobytes()
     np.testing.assert_array_equal(goal, reached)
+
+
+def test_an_insert_grows_the_database_only_when_a_row_is_still_full() -> None:
+    db = SampleDatabase(1, 2, 0.1, capacity=4)
+    for x in (-0.9, -0.3, 0.3, 0.9):
+        row = np.array([[x, x]], np.float32)
+        db.insert(row, row[:, 0], row[:, 0], row[:, 0], row, np.zeros(1, bool))
+    assert db.used == db.capacity == 4
+    near = np.array([[-0.9, -0.9]], np.float32)  # evicts the first sample: its slot is free
+    db.insert(near, near[:, 0], near[:, 0], near[:, 0], near, np.zeros(1, bool))
+    assert db.capacity == 4 and db.slots.tolist() == [0]
+    far = np.array([[0.0, -0.9]], np.float32)  # evicts nothing: the row is full, so it grows
+    db.insert(far, far[:, 0], far[:, 0], far[:, 0], far, np.zeros(1, bool))
+    assert db.capacity == 8 and db.slots.tolist() == [4] and db.used == 5
+
+
+def test_a_database_whose_arrays_disagree_is_refused_not_overrun() -> None:
+    with pytest.raises(ValueError, match="at least one sample"):
+        SampleDatabase(1, 2, 0.1, capacity=0)
+    db = SampleDatabase(2, 2, 0.1, capacity=8)
+    rows, row = np.zeros((2, 2), np.float32), np.zeros(2, np.float32)
+    db.insert(rows, row, row, row, rows, np.zeros(2, bool))
+    db.state = db.state[:, :2].copy()  # as a restore from a bad payload would leave it
+    with pytest.raises(ValueError, match="the database's state is"):
+        db.insert(rows + 0.5, row, row, row, rows, np.zeros(2, bool))
+
+
+def test_the_batch_step_refuses_more_samples_than_its_arrays_hold() -> None:
+    from sonqld.core import batch_kernel
+
+    agent = SONQL(CONFIG.model_copy(update={"mirror": False}), n_nets=2)
+    agent.observe(np.zeros((2, 3)) + 5.0, np.zeros(2), np.ones(2), np.zeros((2, 3)) + 5.0,
+                  np.zeros(2, bool))  # fmt: skip
+    a, c = agent._database_arrays(), agent.config
+    args = (a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"])
+    bounds = (c.target_range, c.learning_rate, c.error_bound)
+    for n_samples in (agent.db.capacity + 1, -1):
+        with pytest.raises(ValueError, match="samples of a capacity of"):
+            batch_kernel.batch_step(
+                agent.weights, *args, n_samples, agent.scaled_actions_np, *bounds
+            )
+
+
+def test_observe_refuses_a_sample_of_no_transitions() -> None:
+    agent = SONQL(CONFIG, n_nets=1)
+    one = np.zeros((1, 3)) + 5.0
+    with pytest.raises(ValueError, match="at least one transition"):
+        agent.observe(one, np.zeros(1), np.ones(1), one, np.zeros(1, bool), steps=np.zeros(1, int))
+    assert agent.db.sizes().tolist() == [0]
+
+
+def test_a_replaced_config_scales_the_next_samples() -> None:
+    agent = SONQL(CONFIG.model_copy(update={"mirror": False}), n_nets=1)
+    agent.config = agent.config.model_copy(update={"value_scale": 2.0})
+    one = np.zeros((1, 3)) + 5.0
+    agent.observe(one, np.zeros(1), np.full(1, 0.5), one, np.zeros(1, bool))
+    assert agent.db.reward[0, 0] == np.float32(1.0)
+
+
+def test_warm_compiles_what_a_sample_goes_through() -> None:
+    from sonqld.core import batch_kernel, sonql
+
+    for depth in (1, 2):
+        sonql.warm(depth)
+    assert {kind[0] for kind in batch_kernel._compiled} >= {2, 3}  # the step, by layer count
+    assert _scaled_sample.signatures and _td_summary.signatures

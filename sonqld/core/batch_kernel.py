@@ -299,12 +299,15 @@ def _with_slp() -> Iterator[None]:
     it builds each pass pipeline, and keeps a value set here until a NUMBA_ variable changes);
     under numba's compiler lock, so no other thread's compilation sees it."""
     with global_compiler_lock:
-        before = config.SLP_VECTORIZE  # type: ignore[attr-defined]
+        before = getattr(config, "SLP_VECTORIZE", None)  # a numba without it: only slower
         config.SLP_VECTORIZE = 1  # type: ignore[attr-defined]
         try:
             yield
         finally:
-            config.SLP_VECTORIZE = before  # type: ignore[attr-defined]
+            if before is None:
+                del config.SLP_VECTORIZE  # type: ignore[attr-defined]
+            else:
+                config.SLP_VECTORIZE = before  # type: ignore[attr-defined]
 
 
 _compiled: set[tuple[object, ...]] = set()
@@ -317,8 +320,12 @@ every iteration, and telling their kind costs more than the check by identity.""
 
 def supports(weights: list[torch.Tensor]) -> bool:
     """Whether the fused step handles these augmented layers (CPU, float32, contiguous)."""
-    return all(
-        w.device.type == "cpu" and w.is_contiguous() and w.numpy().dtype == np.float32
+    return all(  # float32: the only 4-byte floating-point dtype (torch is not imported here)
+        w.device.type == "cpu"
+        and w.is_contiguous()
+        and w.dtype.is_floating_point
+        and not w.dtype.is_complex
+        and w.element_size() == 4
         for w in weights
     )
 
@@ -357,6 +364,8 @@ def batch_step(
         td,
     )
     global _last_arrays
+    if not 0 <= n_samples <= valid.shape[1]:  # the kernel reads valid[:, :n_samples] unchecked
+        raise ValueError(f"{n_samples} samples of a capacity of {valid.shape[1]}")
     arrays = (*weights, *arguments[1:6], scaled_actions)
     if len(arrays) == len(_last_arrays) and all(map(operator.is_, arrays, _last_arrays)):
         _batch_step(*arguments)
@@ -377,26 +386,6 @@ def _run(arguments: tuple[Any, ...]) -> None:
     with contextlib.nullcontext() if kind in _compiled else _with_slp():
         _batch_step(*arguments)
     _compiled.add(kind)
-
-
-def warm(n_layers: int) -> None:
-    """Compile the step for networks of `n_layers` layers, or load it from numba's cache: the
-    first compile on a machine takes ≈ 17 s, which a learner spends before it announces
-    itself (a lock-step daemon waits only seconds for weights)."""
-    weights = tuple(np.zeros((1, 3, 3 if i < n_layers - 1 else 1), F) for i in range(n_layers))
-    samples = np.zeros((1, 1, 3), F), np.zeros((1, 1, 2), F), np.zeros((1, 1), F)
-    _run(
-        (
-            weights,
-            *samples,
-            np.zeros((1, 1), F),
-            np.zeros((1, 1), np.bool_),
-            1,
-            np.zeros(1, F),
-            *(F(0.0),) * 4,
-            np.zeros((1, 1), F),
-        )
-    )
 
 
 def _check(

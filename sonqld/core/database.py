@@ -14,6 +14,7 @@ occupied prefix stays compact. An insert costs one pass over that prefix, O(size
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,8 @@ class SampleDatabase:
     def __init__(self, n_dbs: int, state_dim: int, density: float, capacity: int = 256) -> None:
         if density <= 0.0:
             raise ValueError(f"density τ must be positive, got {density}")
+        if capacity < 1:
+            raise ValueError(f"a database holds at least one sample a row, got {capacity}")
         self.density = density
         self.n_dbs = n_dbs
         self.state_dim = state_dim
@@ -49,6 +52,7 @@ class SampleDatabase:
         """Length of the prefix that holds every valid sample (training reads [:, :used])."""
         self.changes = 0
         """Incremented by every insert (lets callers cache views of the stored samples)."""
+        self._checked: tuple[NDArray[Any], ...] = ()
         self.slots = np.zeros(n_dbs, np.int64)
         """The slot each database's last insert wrote (lets those caches update in place)."""
 
@@ -86,30 +90,43 @@ class SampleDatabase:
             _rows("seq", np.zeros(n, np.int64) if seq is None else seq, np.int64, (n,)),
             _rows("steps", np.ones(n, np.int64) if steps is None else steps, np.int64, (n,)),
         )
-        if not 0 <= self.used <= self.capacity:
-            raise ValueError(f"the prefix {self.used} lies outside the capacity {self.capacity}")
-        if self.used == self.capacity:  # a row may be full: its free slot is in the new half
-            self._grow()
+        self._check_arrays()
+        state_rows, action_rows, scaled_rows = given[0], given[1], given[3]
+        key = np.concatenate([state_rows, action_rows[:, None], scaled_rows[:, None]], axis=1)
         evicted = np.zeros(n, np.int64)
-        self.slots = np.zeros(n, np.int64)
+        slot = np.zeros(n, np.int64)
+        density2 = np.float32(self.density**2)
+        if _evict(self.key, self.valid, self.used, key, density2, evicted, slot):
+            slot[slot < 0] = self.capacity  # full rows: the first slot of the new half
+            self._grow()
         stored = (self.state, self.action, self.reward, self.next_state, self.terminal)
-        self.used = _insert(
-            self.key,
-            self.valid,
-            self.used,
-            np.float32(self.density**2),
-            stored,
-            self.seq,
-            self.steps,
-            given,
-            evicted,
-            self.slots,
+        self.used = _write(
+            stored, self.seq, self.steps, self.key, self.valid, given, key, slot, self.used
         )
+        self.slots = slot
         self.changes += 1
         return evicted
 
+    def _check_arrays(self) -> None:
+        """Refuse arrays that disagree on their shapes (a restore from a bad payload): the
+        compiled insert checks no bounds."""
+        n, capacity = self.n_dbs, self.capacity
+        if not 0 <= self.used <= capacity:
+            raise ValueError(f"the prefix {self.used} lies outside the capacity {capacity}")
+        arrays = tuple(getattr(self, name) for name in self.ARRAYS)
+        if len(arrays) == len(self._checked) and all(map(operator.is_, arrays, self._checked)):
+            return  # the arrays checked last time (held, so no other can take their place)
+        per_sample = {"state": (self.state_dim,), "next_state": (self.state_dim,)}
+        per_sample["key"] = (self.state_dim + 2,)
+        for name, array in zip(self.ARRAYS, arrays, strict=True):
+            want = (n, capacity, *per_sample.get(name, ()))
+            if array.shape != want:
+                raise ValueError(f"the database's {name} is {array.shape}, not {want}")
+        self._checked = arrays
+
     def _grow(self) -> None:
-        """Double the capacity; only reached while τ still lets the database grow."""
+        """Double the capacity: only when a row is full after the evictions, so only while τ
+        still lets the database grow."""
         for name in self.ARRAYS:
             old = getattr(self, name)
             new = np.zeros((old.shape[0], 2 * old.shape[1], *old.shape[2:]), old.dtype)
@@ -127,17 +144,10 @@ def _rows(name: str, value: object, dtype: type, shape: tuple[int, ...]) -> NDAr
 
 
 @njit(cache=True, error_model="numpy")
-def _insert(keys, valid, used, density2, stored, seq, steps, given, evicted, slot):  # type: ignore[no-untyped-def]
-    """Per database t: evict (`_evict`) around the new sample's key [s, a, scaled r], then write
-    the sample into the lowest free slot, slot[t]; returns the new prefix length. The caller
-    grows the arrays first wherever a row could be full."""
-    state, action, reward, scaled_reward, next_state, terminal, new_seq, new_steps = given
-    width = state.shape[1]
-    key = np.empty((state.shape[0], width + 2), np.float32)
-    key[:, :width] = state
-    key[:, width] = action
-    key[:, width + 1] = scaled_reward
-    _evict(keys, valid, used, key, density2, evicted, slot)
+def _write(stored, seq, steps, keys, valid, given, key, slot, used):  # type: ignore[no-untyped-def]
+    """Per database t, the new sample (its key among them) into slot[t], which turns valid:
+    an insert's nine numpy assignments (≈ 3 µs each) in one call; returns the new prefix."""
+    state, action, reward, _, next_state, terminal, new_seq, new_steps = given
     stored_state, stored_action, stored_reward, stored_next, stored_terminal = stored
     for t in range(state.shape[0]):
         n = slot[t]
@@ -158,10 +168,12 @@ def _insert(keys, valid, used, density2, stored, seq, steps, given, evicted, slo
 def _evict(keys, valid, used, key, density2, evicted, slot):  # type: ignore[no-untyped-def]
     """Per database t: invalidate the samples of the prefix [:used] whose key lies closer than
     τ to key[t] (squared distance below `density2`, in float32), count them into evicted[t],
-    and set slot[t] to the lowest free slot (−1 where the row is full). The squares are summed
-    four at a time in pairs, (d0² + d1²) + (d2² + d3²), as numpy's einsum sums them: for keys
-    of up to four variables (states of two) the same samples are evicted bit for bit."""
+    and set slot[t] to the lowest free slot (−1 where the row is full; returns whether one is).
+    The squares are summed four at a time in pairs, (d0² + d1²) + (d2² + d3²), as numpy's
+    einsum sums them: for keys of up to four variables (states of two) the same samples are
+    evicted bit for bit."""
     n_dbs, capacity, width = keys.shape
+    full = False
     for t in range(n_dbs):
         free = -1
         for n in range(used):
@@ -186,3 +198,5 @@ def _evict(keys, valid, used, key, density2, evicted, slot):  # type: ignore[no-
         if free < 0 and used < capacity:
             free = used
         slot[t] = free
+        full = full or free < 0
+    return full

@@ -73,15 +73,8 @@ class SONQL:
             config.scale_action(config.actions()), dtype=torch.float32, device=self.device
         )
         self.scaled_actions_np = self.scaled_actions.cpu().numpy()
-        self._scaling = (
-            np.asarray(config.state_low, np.float64),
-            np.asarray(config.state_high, np.float64),
-            *(float(x) for x in (config.action_low, config.action_high)),
-            *(float(x) for x in (config.reward_low, config.reward_high)),
-            float(config.value_scale),
-            float(config.gamma),
-        )
-        """`observe`'s scaling constants, as `_scaled_sample` takes them."""
+        self._scaling, self._scaling_of = _scaling(config), config
+        """`observe`'s scaling constants, and the config they are of (rebuilt if it is replaced)."""
         can_compile = (
             compiled is not False
             and config.update == "batch"
@@ -131,6 +124,10 @@ class SONQL:
             raise ValueError(
                 f"actions, rewards and steps must be ({n},), got {u.shape}, {r.shape}, {k.shape}"
             )
+        if (k < 1).any():
+            raise ValueError(f"a sample folds at least one transition, got steps {k.tolist()}")
+        if self._scaling_of is not c:
+            self._scaling, self._scaling_of = _scaling(c), c
         s, a, s_next, stored_reward, key_reward = _scaled_sample(x, u, r, x_next, k, self._scaling)
         done = np.asarray(terminal, bool)
         evicted = np.zeros(n, np.int64)
@@ -347,6 +344,39 @@ def _lerp(averages, weights, weight):  # type: ignore[no-untyped-def]
                 average[i] = average[i] + weight * (w[i] - average[i])
             else:
                 average[i] = w[i] + (weight - np.float32(1.0)) * (w[i] - average[i])
+
+
+def warm(hidden_layers: int) -> None:
+    """Compile every numba function a CPU learner's samples go through (observe, the batch
+    step, the average), for networks of `hidden_layers` hidden layers, or load them from
+    numba's cache: the first compile on a machine takes ≈ 25 s, and a learner spends it
+    before it announces itself (a lock-step daemon waits only seconds for weights)."""
+    config = SONQLConfig(
+        state_low=(-1.0,),
+        state_high=(1.0,),
+        action_low=-1.0,
+        action_high=1.0,
+        n_actions=2,
+        hidden=(2,) * hidden_layers,
+    )
+    agent = SONQL(config)
+    for x in (-0.5, 0.5):  # the second insert writes the update's inputs in place
+        one = np.full((1, 1), x)
+        ints = np.zeros(1, np.int64), np.ones(1, np.int64)
+        agent.observe(one, np.zeros(1), np.ones(1), one, np.zeros(1, bool), *ints)
+        agent.learn()
+
+
+def _scaling(config: SONQLConfig) -> tuple[Any, ...]:
+    """`_scaled_sample`'s constants from a config: bounds, value scale, γ."""
+    return (
+        np.asarray(config.state_low, np.float64),
+        np.asarray(config.state_high, np.float64),
+        *(float(x) for x in (config.action_low, config.action_high)),
+        *(float(x) for x in (config.reward_low, config.reward_high)),
+        float(config.value_scale),
+        float(config.gamma),
+    )
 
 
 @njit(cache=True)
