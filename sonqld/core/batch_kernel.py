@@ -101,16 +101,17 @@ def _generate() -> dict[str, Any]:
       d[o] for o < n_learnt, lane by lane (h[i] read once for every o).
     """
     acc = range(BLOCK)
-    sums = ["def _sums(out, o, inp, n, w, t, col):"]
-    sums += [f"    a{k} = F(0.0)" for k in acc]
-    sums += ["    for j in range(n):", "        wj = w[t, j, col]", "        x = inp[j]"]
-    sums += [f"        a{k} += wj * x[{k}]" for k in acc]
+
+    def summing(signature: str, weight: str) -> list[str]:
+        """A function's head and its sums a_k = Σ_{j<n} weight · inp[j, k]."""
+        lines = [f"def {signature}:", *(f"    a{k} = F(0.0)" for k in acc)]
+        lines += ["    for j in range(n):", f"        wj = {weight}", "        x = inp[j]"]
+        return lines + [f"        a{k} += wj * x[{k}]" for k in acc]
+
+    sums = summing("_sums(out, o, inp, n, w, t, col)", "w[t, j, col]")
     sums += ["    y = out[o]"]
     sums += [f"    y[{k}] = a{k}" for k in acc]
-    errors = ["def _errors(out, o, inp, n, w, t, row, h):"]
-    errors += [f"    a{k} = F(0.0)" for k in acc]
-    errors += ["    for j in range(n):", "        wj = w[t, row, j]", "        x = inp[j]"]
-    errors += [f"        a{k} += wj * x[{k}]" for k in acc]
+    errors = summing("_errors(out, o, inp, n, w, t, row, h)", "w[t, row, j]")
     errors += ["    g = h[o]"]
     errors += [f"    b{k} = a{k} * (F(1.0) - g[{k}] * g[{k}])" for k in acc]
     errors += ["    y = out[o]"]
