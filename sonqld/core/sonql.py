@@ -113,8 +113,7 @@ class SONQL:
         c = self.config
         n = self.n_nets
         k = np.ones(n, np.int64) if steps is None else np.asarray(steps, np.int64)
-        raw = [np.asarray(x, np.float64) for x in (state, action, reward, next_state)]
-        x, u, r, x_next = raw
+        x, u, r, x_next = (np.asarray(v, np.float64) for v in (state, action, reward, next_state))
         if x.shape != (n, c.state_dim) or x_next.shape != x.shape:
             raise ValueError(
                 f"states and next states must be ({n}, {c.state_dim}), "
