@@ -6,7 +6,9 @@ Three parts, each doing one thing:
   halves: `sense` (phases 1-2: the reading's state, reward and samples) and `act` (phase 4:
   the command, then the telemetry, off the latency path).
 - `ClockedDriver` (real and scaled time): one tick per period on the daemon's own clock
-  (`sonqld.clock.TickClock`, pure), the command before the samples.
+  (`sonqld.clock.TickClock`, pure), the command before the samples. While the loop waits
+  for a tick's reading, the Zenoh thread that decodes it runs the tick: no hand-over between
+  threads before the command.
 - `LockStepDriver` (tests, benchmarks): one tick per reading, waiting between the halves for
   the weights trained on its samples, with a time-out.
 Nothing on the real-time path waits on the learner, the disk or the dashboard: weights are
@@ -448,11 +450,9 @@ class Daemon:
         for dof, sample in samples.items():
             self._samples[dof].put(encode(sample))
 
-    def act(self, arrival: float, telemetry_later: bool = False) -> None:
-        """Phase 4: act and command, then the telemetry (off the critical path): at once, or
-        with `telemetry_later` once the loop's current callback is done (the clocked tick:
-        its samples and the next tick's timer go first; ≈ 0.1-0.2 ms of building, encoding
-        and putting that then delay nothing of the tick)."""
+    def act(self, arrival: float) -> Decision:
+        """Phase 4: act and send the command. The caller publishes the decision's telemetry
+        (`publish_telemetry`), on the loop's thread, once nothing of the tick waits for it."""
         decision = self.ctl.act(time.monotonic() - arrival)
         self._send(decision)
         now = time.monotonic()
@@ -460,10 +460,7 @@ class Daemon:
         for published in self.published.values():
             self.metrics.weights_delay.append(now - published)
         self.published.clear()
-        if telemetry_later:
-            self.loop.call_soon(self._publish_telemetry, decision)
-        else:
-            self._publish_telemetry(decision)
+        return decision
 
     def stale(self, lateness: float) -> None:
         """No valid reading for `stale_after` sample times: stop the robot, say why."""
@@ -475,13 +472,13 @@ class Daemon:
         last = self.ctl.reading
         decision = self.ctl.stale(last.stamp if last else 0.0, lateness, reason)
         self._send(decision)
-        self._publish_telemetry(decision)
+        self.publish_telemetry(decision)
         self.metrics.stale_ticks += 1
 
     def _send(self, decision: Decision) -> None:
         self._cmd.put(encode(decision.command))
 
-    def _publish_telemetry(self, decision: Decision) -> None:
+    def publish_telemetry(self, decision: Decision) -> None:
         for dof, t in decision.telemetry.items():
             self._telemetry[dof].put(encode(t))
         now = time.monotonic()
@@ -500,13 +497,15 @@ class ClockedDriver:
     """Real and scaled time: one tick per period on the daemon's clock (`sonqld.clock`).
 
     The loop sleeps (`loop.call_at`) until `spin` before the expected arrival, so Zenoh's
-    callbacks are served meanwhile, then blocks on an event (the GIL released, so Zenoh's
-    thread can decode) until the reading is there, at most `wait` past its expected arrival.
-    A reading is decoded on Zenoh's thread into a latest-value slot (no hand-over per
-    reading); the tick senses the newest one, acts and commands, then publishes the samples;
-    the telemetry follows once the tick (and its next timer) is done. A tick with no new
-    reading does nothing; `stale_after` sample times without one is stale. A reading outside
-    any tick's wait gets a tick of its own at once.
+    callbacks are served meanwhile, then parks in the tick, blocked on an event (the GIL
+    released), at most `wait` past the expected arrival. While it is parked nothing else
+    touches the daemon's state, so the reading's own Zenoh thread, which has just decoded it,
+    runs the tick there and then (`arrived`): sense, act, command, samples, with no hand-over
+    between threads before the command. The loop's thread then wakes, publishes the telemetry
+    once the tick and its next timer are done, and schedules the next tick. If the reading is
+    not there when the wait ends, the loop's thread ticks on the newest one itself, or on
+    none. A tick with no new reading does nothing; `stale_after` sample times without one is
+    stale. A reading outside any tick's wait gets a tick of its own on the loop at once.
     """
 
     def __init__(self, daemon: Daemon) -> None:
@@ -518,18 +517,37 @@ class ClockedDriver:
         self._used: tuple[Any, float, str] | None = None
         self._arrived = threading.Event()
         """Set by Zenoh's thread after each new reading: ends the tick's wait for it."""
+        self._window = threading.Lock()
+        """Held by the thread that runs a parked tick, and by the loop's to open and close it."""
         self._waiting = False
-        """A tick is waiting for its reading (read by Zenoh's thread)."""
+        """A tick is parked, waiting for its reading (read by Zenoh's thread)."""
+        self._waited_from = -math.inf
+        """When the parked tick stopped sleeping: its lateness counts from there at most."""
+        self._ran: _TickRun | None = None
+        """The parked tick, run on Zenoh's thread."""
         self._timer: asyncio.TimerHandle | None = None
 
     def arrived(self, reading: Any, arrival: float, source: str) -> None:
-        """Zenoh's thread: the newest reading."""
-        self._latest = (reading, arrival, source)  # one reference swap: atomic
+        """Zenoh's thread: the newest reading; the parked tick runs on it here."""
+        latest = self._latest = (reading, arrival, source)  # one reference swap: atomic
+        if self._waiting and self._window.acquire(blocking=False):
+            try:
+                if self._waiting and self._ran is None:  # the loop's thread is still parked
+                    self._ran = self._run(latest)
+            finally:
+                self._window.release()
         self._arrived.set()
         if not self.clock.started:
             self.d._threadsafe(self._start, arrival)
         elif not self._waiting:  # outside its tick's wait: tick on it as soon as possible
             self.d._threadsafe(self._late_tick)
+
+    def _run(self, latest: tuple[Any, float, str]) -> _TickRun:
+        start = time.monotonic()
+        try:
+            return _TickRun(start, self._tick_on(latest, start, self._waited_from), None)
+        except Exception as exc:  # raised again on the loop's thread, as if it had run there
+            return _TickRun(start, None, exc)
 
     def weights_installed(self) -> None:
         """Clocked ticks never wait for weights."""
@@ -544,24 +562,36 @@ class ClockedDriver:
         self._timer = self.d.loop.call_at(self.clock.wake(expected), self._tick, expected)
 
     def _tick(self, expected: float) -> None:
-        """Wait for the reading expected now, tick on the newest one, schedule the next tick."""
+        """Wait for the reading expected now (ticked on by Zenoh's thread if it comes), else
+        tick on the newest one; publish the telemetry later, schedule the next tick."""
         limit = self.clock.limit(expected)
-        self._waiting = True
-        while (latest := self._latest) is None or latest is self._used:
+        with self._window:
+            self._ran = None
+            self._waited_from = self.clock.wake(expected)
+            self._waiting = True
+        while self._ran is None and ((latest := self._latest) is None or latest is self._used):
             remaining = limit - time.monotonic()
             if remaining <= 0:
                 break
             self._arrived.wait(remaining)
             self._arrived.clear()
-        self._waiting = False
-        latest = self._latest  # one that came as the wait ended got no late tick: use it now
-        start = time.monotonic()
-        if latest is not None and latest is not self._used:
-            self._tick_on(latest, start, self.clock.wake(expected))
-        else:
-            self.d.metrics.tick(start, start - limit)
-        period = self.clock.period
-        if start - self.d.last_valid >= self.d.cfg.daemon.stale_after * period:
+        with self._window:  # a tick running on Zenoh's thread ends first
+            self._waiting = False
+            ran = self._ran
+        if ran is None:
+            latest = self._latest  # one that came as the wait ended got no late tick: use it now
+            ran = _TickRun(time.monotonic(), None, None)
+            if latest is not None and latest is not self._used:
+                ran = ran._replace(decision=self._tick_on(latest, ran.start, self._waited_from))
+            else:
+                self.d.metrics.tick(ran.start, ran.start - limit)
+        elif ran.error is not None:
+            raise ran.error
+        elif self._latest is not self._used:  # came while Zenoh's thread ticked
+            self.d.loop.call_soon(self._late_tick)
+        if ran.decision is not None:
+            self.d.loop.call_soon(self.d.publish_telemetry, ran.decision)
+        if ran.start - self.d.last_valid >= self.d.cfg.daemon.stale_after * self.clock.period:
             self.d.stale(time.monotonic() - expected)
         self._schedule(self.clock.advance(time.monotonic()))
 
@@ -569,24 +599,38 @@ class ClockedDriver:
         """A reading that came while no tick waited (late, or early): use it now."""
         latest = self._latest
         if latest is not None and latest is not self._used:
-            self._tick_on(latest, time.monotonic(), -math.inf)
+            decision = self._tick_on(latest, time.monotonic(), -math.inf)
+            if decision is not None:
+                self.d.loop.call_soon(self.d.publish_telemetry, decision)
 
-    def _tick_on(self, latest: tuple[Any, float, str], start: float, waited_from: float) -> None:
+    def _tick_on(
+        self, latest: tuple[Any, float, str], start: float, waited_from: float
+    ) -> Decision | None:
         """Tick on `latest`; lateness from its arrival, or from when the wait began if later.
-        The command goes first: the samples are not on the latency path."""
+        The command goes first: the samples are not on the latency path. None: no new valid
+        reading, no decision."""
         self._used = latest
         reading, arrival, source = latest
         self.d.metrics.tick(start, start - max(arrival, waited_from))
         self.clock.follow(arrival)
         samples = self.d.sense(reading, arrival, source)
         if samples is None:
-            return
-        self.d.act(arrival, telemetry_later=True)
+            return None
+        decision = self.d.act(arrival)
         self.d.publish(samples)
+        return decision
 
     def close(self) -> None:
         if self._timer is not None:
             self._timer.cancel()
+
+
+class _TickRun(NamedTuple):
+    """A clocked tick's outcome: when it started, its decision, what it raised."""
+
+    start: float
+    decision: Decision | None
+    error: Exception | None
 
 
 class LockStepDriver:
@@ -633,7 +677,7 @@ class LockStepDriver:
         if self._timeout is not None:
             self._timeout.cancel()
             self._timeout = None
-        self.d.act(arrival)
+        self.d.publish_telemetry(self.d.act(arrival))
         self._arm_watchdog(self.d.cfg.daemon.stale_after * self.d.sample_period)
 
     def _arm_watchdog(self, delay: float) -> None:

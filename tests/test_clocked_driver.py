@@ -1,0 +1,150 @@
+"""The clocked driver's hand-over: a parked tick runs on the thread that brings its reading.
+
+A fake daemon records which thread sensed, acted and published telemetry; the loop is a
+real (not running) asyncio loop, so `_tick` runs on this test's thread as on the loop's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Iterator
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+from sonqld.daemon import ClockedDriver
+
+PERIOD_S = 10.0
+"""Long enough that a tick's wait (2 s) never runs out before the test's reading comes."""
+
+
+class FakeDaemon:
+    def __init__(self, loop: asyncio.AbstractEventLoop, fail: bool = False) -> None:
+        rt = SimpleNamespace(spin=0.001, wait=2.0)
+        self.cfg = SimpleNamespace(daemon=SimpleNamespace(realtime=rt, stale_after=3))
+        self.sample_period = PERIOD_S
+        self.loop = loop
+        self.fail = fail
+        self.last_valid = time.monotonic()
+        self.ticks: list[tuple[float, float]] = []
+        self.metrics = SimpleNamespace(tick=lambda start, late: self.ticks.append((start, late)))
+        self.acted: list[tuple[int, Any]] = []
+        """(thread, reading) per decision."""
+        self.telemetry: list[tuple[int, Any]] = []
+        self.stale_ticks = 0
+        self.current: Any = None
+        """The reading being ticked on (the fake's samples carry nothing else)."""
+
+    def sense(self, reading: Any, arrival: float, source: str) -> dict[str, Any] | None:
+        if self.fail:
+            raise RuntimeError("sense failed")
+        self.last_valid = arrival
+        return {"dof": reading}
+
+    def act(self, arrival: float) -> Any:
+        self.acted.append((threading.get_ident(), self.current))
+        return ("decision", self.current)
+
+    def publish(self, samples: dict[str, Any]) -> None:
+        self.current = None
+
+    def publish_telemetry(self, decision: Any) -> None:
+        self.telemetry.append((threading.get_ident(), decision))
+
+    def stale(self, lateness: float) -> None:
+        self.stale_ticks += 1
+
+    def _threadsafe(self, fn: Any, *args: Any) -> None:
+        self.loop.call_soon_threadsafe(fn, *args)
+
+
+@pytest.fixture
+def loop() -> Iterator[asyncio.AbstractEventLoop]:
+    loop = asyncio.new_event_loop()
+    yield loop
+    loop.close()
+
+
+def started(daemon: FakeDaemon) -> tuple[ClockedDriver, float]:
+    driver = ClockedDriver(daemon)  # type: ignore[arg-type]
+    return driver, driver.clock.start(time.monotonic())  # the tick wakes now, waits ≤ 2 s
+
+
+def bring(driver: ClockedDriver, daemon: FakeDaemon, reading: str) -> threading.Thread:
+    """A Zenoh-like thread that delivers `reading` once the tick is parked waiting for it."""
+
+    def deliver() -> None:
+        deadline = time.monotonic() + 5.0
+        while not driver._waiting and time.monotonic() < deadline:
+            time.sleep(0.001)
+        daemon.current = reading
+        driver.arrived(reading, time.monotonic(), "plant")
+
+    thread = threading.Thread(target=deliver)
+    thread.start()
+    return thread
+
+
+def drain(loop: asyncio.AbstractEventLoop) -> None:
+    loop.run_until_complete(asyncio.sleep(0))
+
+
+def test_a_parked_tick_runs_on_the_readings_thread_and_telemetry_on_the_loops(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon = FakeDaemon(loop)
+    driver, expected = started(daemon)
+    thread = bring(driver, daemon, "r1")
+    driver._tick(expected)
+    thread.join()
+    assert daemon.acted == [(thread.ident, "r1")]
+    assert daemon.telemetry == []  # not before the loop's current callback is done
+    drain(loop)
+    assert daemon.telemetry == [(threading.get_ident(), ("decision", "r1"))]
+    [(_, lateness)] = daemon.ticks
+    assert 0.0 <= lateness < 1.0
+    driver._late_tick()  # the reading was used: no second tick on it
+    assert len(daemon.acted) == 1
+    driver.close()
+
+
+def test_an_error_on_the_readings_thread_is_raised_on_the_loops(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon = FakeDaemon(loop, fail=True)
+    driver, expected = started(daemon)
+    thread = bring(driver, daemon, "r1")
+    with pytest.raises(RuntimeError, match="sense failed"):
+        driver._tick(expected)
+    thread.join()
+    assert daemon.acted == []
+
+
+def test_a_reading_there_before_the_tick_is_ticked_on_by_the_loop(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon = FakeDaemon(loop)
+    driver, expected = started(daemon)
+    daemon.current = "early"
+    driver.arrived("early", time.monotonic(), "plant")  # no tick waits: a late tick is queued
+    driver._tick(expected)
+    assert daemon.acted == [(threading.get_ident(), "early")]
+    drain(loop)  # the queued late tick finds it used
+    assert len(daemon.acted) == 1
+    assert daemon.telemetry == [(threading.get_ident(), ("decision", "early"))]
+    driver.close()
+
+
+def test_no_reading_in_the_wait_is_a_tick_on_nothing(loop: asyncio.AbstractEventLoop) -> None:
+    daemon = FakeDaemon(loop)
+    daemon.cfg.daemon.realtime.wait = 0.02
+    driver = ClockedDriver(daemon)  # type: ignore[arg-type]
+    expected = driver.clock.start(time.monotonic())
+    driver._tick(expected)
+    assert daemon.acted == [] and daemon.telemetry == []
+    [(_, lateness)] = daemon.ticks
+    assert lateness >= 0.0
+    driver.close()
