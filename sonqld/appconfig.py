@@ -70,6 +70,15 @@ class RealtimeConfig(Strict):
         description="wall s past a reading's expected arrival that its tick still waits for it "
         "(at most half a period with `spin`); a later reading is used by the next tick",
     )
+    rehearse: float = Field(
+        0.0006,
+        ge=0,
+        le=0.05,
+        description="wall s before a reading's expected arrival at which the daemon rehearses "
+        "the tick's pure work on the last reading (decode, checks, forward pass, encode), so "
+        "the tick finds it in the caches (on a VM a call idle 10 ms costs ≈ 10× a warm one); "
+        "0: never",
+    )
 
 
 class DaemonConfig(Strict):

@@ -306,6 +306,14 @@ class Controller:
             slot.state = now.state
         return samples
 
+    def rehearse(self, reading: Any) -> None:
+        """The tick's pure work on `reading`, nothing kept: the behaviour's check and each
+        learnt network's Q-values for the current state (`Daemon.rehearse`)."""
+        self.behaviour.check(reading)
+        for slot in self.learnt.values():
+            if slot.layers is not None and slot.state is not None:
+                slot.inputs.q_values(slot.layers, slot.config.scale_one_state(slot.state))
+
     def act(self, lateness: float) -> Decision:
         """Phase 4 on the last sensed reading: propose, arbitrate, command, report."""
         assert self.reading is not None, "act before sense"

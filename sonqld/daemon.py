@@ -55,6 +55,7 @@ from schemas import (
     StreamSpec,
     StreamTopic,
     Weights,
+    WireMessage,
     admin_pattern,
     alive_key,
     decode,
@@ -225,6 +226,9 @@ class Daemon:
         robot = cfg.robot
         self.streams = {d: StreamId(robot, cfg.behavior, d) for d in self.ctl.learnt}
         self._cmd = bus.detected_publisher(session, behaviour.command_key)
+        self._last_command: WireMessage | None = None
+        self._rehearsal: tuple[str, bytes, type[WireMessage]] | None = None
+        """The last valid reading's key, payload and type (`rehearse`)."""
         self._specs = {
             d: bus.latest_publisher(session, stream_key(s, StreamTopic.SPEC))
             for d, s in self.streams.items()
@@ -282,11 +286,13 @@ class Daemon:
             if not self.plant.admit(source, arrival)[0]:
                 self.rejections.add(f"{topic}:foreign_source")
                 return
+            payload = sample.payload.to_bytes()
             try:
-                reading = decode(key, sample.payload.to_bytes(), reading_type)
+                reading = decode(key, payload, reading_type)
             except DecodeError as exc:
                 self.rejections.add(f"{topic}:{exc.reason}", exc.detail)
                 return
+            self._rehearsal = (key, payload, reading_type)
             self.driver.arrived(reading, arrival, source)
 
         return callback
@@ -476,7 +482,19 @@ class Daemon:
         self.metrics.stale_ticks += 1
 
     def _send(self, decision: Decision) -> None:
+        self._last_command = decision.command
         self._cmd.put(encode(decision.command))
+
+    def rehearse(self) -> None:
+        """The tick's pure work on the last valid reading, its result dropped: decode, the
+        behaviour's check, each network's forward pass, the last command's encoding. Run just
+        before a reading is due, it brings that code and data back into the caches."""
+        if self._rehearsal is None:
+            return
+        reading = decode(*self._rehearsal)
+        self.ctl.rehearse(reading)
+        if self._last_command is not None:
+            encode(self._last_command)
 
     def publish_telemetry(self, decision: Decision) -> None:
         for dof, t in decision.telemetry.items():
@@ -502,7 +520,9 @@ class ClockedDriver:
     touches the daemon's state, so the reading's own Zenoh thread, which has just decoded it,
     runs the tick there and then (`arrived`): sense, act, command, samples, with no hand-over
     between threads before the command. The loop's thread then wakes, publishes the telemetry
-    once the tick and its next timer are done, and schedules the next tick. If the reading is
+    once the tick and its next timer are done, and schedules the next tick. `rehearse` before
+    the expected arrival, the parked loop runs the tick's pure work once (`Daemon.rehearse`),
+    so that the tick finds its code and data warm. If the reading is
     not there when the wait ends, the loop's thread ticks on the newest one itself, or on
     none. A tick with no new reading does nothing; `stale_after` sample times without one is
     stale. A reading outside any tick's wait gets a tick of its own on the loop at once.
@@ -512,6 +532,7 @@ class ClockedDriver:
         self.d = daemon
         rt = daemon.cfg.daemon.realtime
         self.clock = TickClock(daemon.sample_period, rt.spin, rt.wait)
+        self._rehearse = min(rt.rehearse, rt.spin)
         self._latest: tuple[Any, float, str] | None = None
         """Newest decoded reading (reading, arrival, source): written by Zenoh's thread."""
         self._used: tuple[Any, float, str] | None = None
@@ -569,6 +590,8 @@ class ClockedDriver:
             self._ran = None
             self._waited_from = self.clock.wake(expected)
             self._waiting = True
+        if self._rehearse > 0.0:
+            self._rehearse_before(expected - self._rehearse)
         while self._ran is None and ((latest := self._latest) is None or latest is self._used):
             remaining = limit - time.monotonic()
             if remaining <= 0:
@@ -594,6 +617,17 @@ class ClockedDriver:
         if ran.start - self.d.last_valid >= self.d.cfg.daemon.stale_after * self.clock.period:
             self.d.stale(time.monotonic() - expected)
         self._schedule(self.clock.advance(time.monotonic()))
+
+    def _rehearse_before(self, at: float) -> None:
+        """Wait (for the reading, which Zenoh's thread then ticks on) until `at`, then, if it
+        has not come, rehearse the tick; the window's lock keeps the real tick out meanwhile
+        (a reading that comes then is ticked on by this thread right after)."""
+        while (remaining := at - time.monotonic()) > 0 and self._ran is None:
+            self._arrived.wait(remaining)
+            self._arrived.clear()
+        with self._window:
+            if self._ran is None and self._latest is self._used:
+                self.d.rehearse()
 
     def _late_tick(self) -> None:
         """A reading that came while no tick waited (late, or early): use it now."""

@@ -23,7 +23,7 @@ PERIOD_S = 10.0
 
 class FakeDaemon:
     def __init__(self, loop: asyncio.AbstractEventLoop, fail: bool = False) -> None:
-        rt = SimpleNamespace(spin=0.001, wait=2.0)
+        rt = SimpleNamespace(spin=0.001, wait=2.0, rehearse=0.0)
         self.cfg = SimpleNamespace(daemon=SimpleNamespace(realtime=rt, stale_after=3))
         self.sample_period = PERIOD_S
         self.loop = loop
@@ -35,6 +35,7 @@ class FakeDaemon:
         """(thread, reading) per decision."""
         self.telemetry: list[tuple[int, Any]] = []
         self.stale_ticks = 0
+        self.rehearsed: list[float] = []
         self.current: Any = None
         """The reading being ticked on (the fake's samples carry nothing else)."""
 
@@ -57,6 +58,9 @@ class FakeDaemon:
     def stale(self, lateness: float) -> None:
         self.stale_ticks += 1
 
+    def rehearse(self) -> None:
+        self.rehearsed.append(time.monotonic())
+
     def _threadsafe(self, fn: Any, *args: Any) -> None:
         self.loop.call_soon_threadsafe(fn, *args)
 
@@ -73,12 +77,17 @@ def started(daemon: FakeDaemon) -> tuple[ClockedDriver, float]:
     return driver, driver.clock.start(time.monotonic())  # the tick wakes now, waits ≤ 2 s
 
 
-def bring(driver: ClockedDriver, daemon: FakeDaemon, reading: str) -> threading.Thread:
-    """A Zenoh-like thread that delivers `reading` once the tick is parked waiting for it."""
+def bring(
+    driver: ClockedDriver, daemon: FakeDaemon, reading: str, after_rehearsal: bool = False
+) -> threading.Thread:
+    """A Zenoh-like thread that delivers `reading` once the tick is parked waiting for it
+    (and, with `after_rehearsal`, once the tick has rehearsed)."""
 
     def deliver() -> None:
         deadline = time.monotonic() + 5.0
-        while not driver._waiting and time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (
+            driver._waiting and (daemon.rehearsed or not after_rehearsal)
+        ):
             time.sleep(0.001)
         daemon.current = reading
         driver.arrived(reading, time.monotonic(), "plant")
@@ -147,4 +156,38 @@ def test_no_reading_in_the_wait_is_a_tick_on_nothing(loop: asyncio.AbstractEvent
     assert daemon.acted == [] and daemon.telemetry == []
     [(_, lateness)] = daemon.ticks
     assert lateness >= 0.0
+    driver.close()
+
+
+def rehearsing(loop: asyncio.AbstractEventLoop) -> tuple[FakeDaemon, ClockedDriver, float]:
+    """A tick that wakes now, rehearses 0.1 s later and waits ≤ 2 s past its expected reading."""
+    daemon = FakeDaemon(loop)
+    daemon.cfg.daemon.realtime.spin = daemon.cfg.daemon.realtime.rehearse = 0.5
+    driver = ClockedDriver(daemon)  # type: ignore[arg-type]
+    expected = driver.clock.start(time.monotonic() + 0.6)
+    return daemon, driver, expected
+
+
+def test_the_tick_rehearses_shortly_before_its_reading_is_due(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon, driver, expected = rehearsing(loop)
+    thread = bring(driver, daemon, "r1", after_rehearsal=True)
+    driver._tick(expected)
+    thread.join()
+    (rehearsed,) = daemon.rehearsed
+    assert expected - 0.5 <= rehearsed < expected
+    assert daemon.acted == [(thread.ident, "r1")]
+    driver.close()
+
+
+def test_a_reading_before_the_rehearsal_is_ticked_on_at_once_without_it(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon, driver, expected = rehearsing(loop)
+    thread = bring(driver, daemon, "r1")
+    driver._tick(expected)
+    thread.join()
+    assert daemon.rehearsed == []
+    assert daemon.acted == [(thread.ident, "r1")]
     driver.close()

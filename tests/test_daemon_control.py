@@ -309,3 +309,26 @@ def test_the_control_loop_and_the_dashboard_never_import_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_rehearsal_changes_nothing_the_tick_uses() -> None:
+    """`Controller.rehearse` warms the tick's code (`Daemon.rehearse`): the decisions, the
+    samples and the random draws after it are those without it."""
+    runs = []
+    for rehearse in (False, True):
+        cfg = config()
+        ctl = controller(cfg)
+        assert install(ctl, Dof.YAW, weights_favouring(cfg, Dof.YAW, 1.0))
+        decisions = []
+        for seq in range(30):
+            r = reading(seq, yaw=0.3 * np.sin(seq), x=0.1 * np.cos(seq))
+            if rehearse:
+                ctl.rehearse(r)
+            assert ctl.accept(r)
+            samples = ctl.sense(r)
+            if rehearse:
+                ctl.rehearse(r)
+            decision = ctl.act(0.0)
+            decisions.append((decision.command.model_dump(), samples, ctl.rejection_counts()))
+        runs.append(decisions)
+    assert runs[0] == runs[1]
