@@ -167,7 +167,9 @@ class Behaviour(ABC):
         """Where the daemon publishes `command`'s message."""
 
     def check(self, reading: Any) -> str | None:
-        """Why `reading` cannot be used (a short reason for the counters), or None."""
+        """Why `reading` cannot be used (a short reason for the counters), or None. Pure: the
+        daemon also calls it on the last reading just before the next is due (a rehearsal
+        that warms the tick's code, `daemon.realtime.rehearse`)."""
         return None
 
     @abstractmethod

@@ -191,3 +191,26 @@ def test_a_reading_before_the_rehearsal_is_ticked_on_at_once_without_it(
     assert daemon.rehearsed == []
     assert daemon.acted == [(thread.ident, "r1")]
     driver.close()
+
+
+def test_a_reading_during_the_rehearsal_is_ticked_on_by_the_loop_right_after(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    daemon, driver, expected = rehearsing(loop)
+    threads = []
+
+    def rehearse_while_a_reading_comes() -> None:
+        daemon.rehearsed.append(time.monotonic())
+        daemon.current = "r1"
+        thread = threading.Thread(target=driver.arrived, args=("r1", time.monotonic(), "plant"))
+        thread.start()
+        thread.join()  # it found the window taken: the reading waits in the slot
+        threads.append(thread)
+
+    daemon.rehearse = rehearse_while_a_reading_comes  # type: ignore[method-assign]
+    driver._tick(expected)
+    assert len(daemon.rehearsed) == 1 and len(threads) == 1
+    assert daemon.acted == [(threading.get_ident(), "r1")]
+    drain(loop)
+    assert len(daemon.acted) == 1
+    driver.close()
