@@ -262,10 +262,13 @@ def daemons_step(n: int, minutes: float, out: Path) -> dict[str, Any]:
         )
     summary = json.loads((run / "summary.json").read_text())
     rt = summary["run"]["realtime"]
+    # a robot without a figure (`{"n": 0}`: it never ticked, or never commanded) is the worst
     worst = {
-        "lateness_p99_ms": max(r["tick_lateness"]["p99_ms"] for r in rt.values()),
-        "lateness_max_ms": max(r["tick_lateness"]["max_ms"] for r in rt.values()),
-        "reading_to_command_p99_ms": max(r["reading_to_command"]["p99_ms"] for r in rt.values()),
+        "lateness_p99_ms": max(r["tick_lateness"].get("p99_ms", math.inf) for r in rt.values()),
+        "lateness_max_ms": max(r["tick_lateness"].get("max_ms", math.inf) for r in rt.values()),
+        "reading_to_command_p99_ms": max(
+            r["reading_to_command"].get("p99_ms", math.inf) for r in rt.values()
+        ),
     }
     trips = [t for r in rt.values() if (t := r.get("plant_round_trip", {})).get("n")]
     plant = {f"plant_round_trip_{p}_ms": max(t[f"{p}_ms"] for t in trips) for p in ("p50", "p99")}
