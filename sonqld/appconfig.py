@@ -15,7 +15,7 @@ import fnmatch
 import json
 import tomllib
 from pathlib import Path
-from typing import Any, Literal, NamedTuple, Self
+from typing import Annotated, Any, Literal, NamedTuple, Self
 
 from pydantic import Field, ValidationError, model_validator
 
@@ -69,6 +69,13 @@ class RealtimeConfig(Strict):
         gt=0,
         description="wall s past a reading's expected arrival that its tick still waits for it "
         "(at most half a period with `spin`); a later reading is used by the next tick",
+    )
+    cpus: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None,
+        min_length=1,
+        description="CPUs the daemon and all its threads run on (sched_setaffinity), e.g. "
+        "[1]: the tick, its rehearsal and Zenoh's threads then share one core's caches; "
+        "none: any CPU",
     )
     rehearse: float = Field(
         0.0006,

@@ -79,7 +79,19 @@ _MCL_CURRENT_FUTURE = 3
 
 
 def apply_realtime(rt: RealtimeConfig) -> tuple[bool, str]:
-    """Real-time scheduling for this thread and those it starts; (granted, what happened)."""
+    """Real-time scheduling and the CPUs for this thread and those it starts; (real-time
+    granted, what happened)."""
+    granted, note = _scheduling(rt)
+    if rt.cpus:
+        try:
+            os.sched_setaffinity(0, rt.cpus)
+        except (OSError, AttributeError) as exc:
+            return granted, f"{note}; CPUs {rt.cpus} refused ({exc}): any CPU"
+        note += f"; on CPUs {rt.cpus}"
+    return granted, note
+
+
+def _scheduling(rt: RealtimeConfig) -> tuple[bool, str]:
     if rt.policy == "other":
         return False, "normal scheduling, as configured"
     policy = getattr(os, _POLICIES[rt.policy], None)

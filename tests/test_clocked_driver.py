@@ -1,4 +1,5 @@
-"""The clocked driver's hand-over: a parked tick runs on the thread that brings its reading.
+"""The clocked driver's hand-over (a parked tick runs on the thread that brings its reading),
+and the CPUs the daemon keeps to.
 
 A fake daemon records which thread sensed, acted and published telemetry; the loop is a
 real (not running) asyncio loop, so `_tick` runs on this test's thread as on the loop's.
@@ -7,6 +8,8 @@ real (not running) asyncio loop, so `_tick` runs on this test's thread as on the
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -214,3 +217,23 @@ def test_a_reading_during_the_rehearsal_is_ticked_on_by_the_loop_right_after(
     drain(loop)
     assert len(daemon.acted) == 1
     driver.close()
+
+
+def test_the_daemon_and_the_threads_it_starts_keep_to_the_configured_cpus() -> None:
+    """In a child process: the test runner's own CPUs stay as they are."""
+    script = """
+import os, threading
+from sonqld.appconfig import RealtimeConfig
+from sonqld.daemon import apply_realtime
+cpu = min(os.sched_getaffinity(0))
+granted, note = apply_realtime(RealtimeConfig(policy="other", cpus=[cpu]))
+seen = []
+t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
+t.start(); t.join()
+assert os.sched_getaffinity(0) == {cpu} and seen == [{cpu}], (note, seen)
+assert not granted and f"on CPUs [{cpu}]" in note, note
+_, note = apply_realtime(RealtimeConfig(policy="other", cpus=[4095]))
+assert "CPUs [4095] refused" in note and os.sched_getaffinity(0) == {cpu}, note
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
