@@ -239,8 +239,8 @@ class Daemon:
         self.streams = {d: StreamId(robot, cfg.behavior, d) for d in self.ctl.learnt}
         self._cmd = bus.detected_publisher(session, behaviour.command_key)
         self._last_command: WireMessage | None = None
-        self._rehearsal: tuple[str, bytes, type[WireMessage]] | None = None
-        """The last valid reading's key, payload and type (`rehearse`)."""
+        self._last_payload: bytes | None = None
+        """The last valid reading as it came (`rehearse`)."""
         self._specs = {
             d: bus.latest_publisher(session, stream_key(s, StreamTopic.SPEC))
             for d, s in self.streams.items()
@@ -304,7 +304,7 @@ class Daemon:
             except DecodeError as exc:
                 self.rejections.add(f"{topic}:{exc.reason}", exc.detail)
                 return
-            self._rehearsal = (key, payload, reading_type)
+            self._last_payload = payload
             self.driver.arrived(reading, arrival, source)
 
         return callback
@@ -501,9 +501,10 @@ class Daemon:
         """The tick's pure work on the last valid reading, its result dropped: decode, the
         behaviour's check, each network's forward pass, the last command's encoding. Run just
         before a reading is due, it brings that code and data back into the caches."""
-        if self._rehearsal is None:
+        if self._last_payload is None:
             return
-        reading = decode(*self._rehearsal)
+        behaviour = self.ctl.behaviour
+        reading = decode(behaviour.reading_key, self._last_payload, behaviour.reading_type)
         self.ctl.rehearse(reading)
         if self._last_command is not None:
             encode(self._last_command)
@@ -534,10 +535,10 @@ class ClockedDriver:
     between threads before the command. The loop's thread then wakes, publishes the telemetry
     once the tick and its next timer are done, and schedules the next tick. `rehearse` before
     the expected arrival, the parked loop runs the tick's pure work once (`Daemon.rehearse`),
-    so that the tick finds its code and data warm. If the reading is
-    not there when the wait ends, the loop's thread ticks on the newest one itself, or on
-    none. A tick with no new reading does nothing; `stale_after` sample times without one is
-    stale. A reading outside any tick's wait gets a tick of its own on the loop at once.
+    so that the tick finds its code and data warm. If the reading is not there when the wait
+    ends, the loop's thread ticks on the newest one itself, or on none. A tick with no new
+    reading does nothing; `stale_after` sample times without one is stale. A reading outside
+    any tick's wait gets a tick of its own on the loop at once.
     """
 
     def __init__(self, daemon: Daemon) -> None:
@@ -602,10 +603,16 @@ class ClockedDriver:
             self._ran = None
             self._waited_from = self.clock.wake(expected)
             self._waiting = True
-        if self._rehearse > 0.0:
-            self._rehearse_before(expected - self._rehearse)
+        rehearse_at = expected - self._rehearse if self._rehearse > 0.0 else math.inf
         while self._ran is None and ((latest := self._latest) is None or latest is self._used):
-            remaining = limit - time.monotonic()
+            now = time.monotonic()
+            if now >= rehearse_at:  # once; the lock keeps the real tick out meanwhile (a
+                rehearse_at = math.inf  # reading that comes then is ticked on right after)
+                with self._window:
+                    if self._ran is None and self._latest is self._used:  # still nothing came
+                        self.d.rehearse()
+                continue
+            remaining = min(limit, rehearse_at) - now
             if remaining <= 0:
                 break
             self._arrived.wait(remaining)
@@ -629,17 +636,6 @@ class ClockedDriver:
         if ran.start - self.d.last_valid >= self.d.cfg.daemon.stale_after * self.clock.period:
             self.d.stale(time.monotonic() - expected)
         self._schedule(self.clock.advance(time.monotonic()))
-
-    def _rehearse_before(self, at: float) -> None:
-        """Wait (for the reading, which Zenoh's thread then ticks on) until `at`, then, if it
-        has not come, rehearse the tick; the window's lock keeps the real tick out meanwhile
-        (a reading that comes then is ticked on by this thread right after)."""
-        while (remaining := at - time.monotonic()) > 0 and self._ran is None:
-            self._arrived.wait(remaining)
-            self._arrived.clear()
-        with self._window:
-            if self._ran is None and self._latest is self._used:
-                self.d.rehearse()
 
     def _late_tick(self) -> None:
         """A reading that came while no tick waited (late, or early): use it now."""
