@@ -138,9 +138,7 @@ def greedy_lengths(
         wh[:, i], bh[:, i] = w, b
     wo, bo = layers[-1]
     actions = config.scale_action(config.actions()).astype(np.float32)
-    lengths = np.empty(position.shape, np.int64)
-    _run_kernel(
-        actions.size,
+    network = (
         np.ascontiguousarray(w1, np.float32),
         np.ascontiguousarray(b1, np.float32),
         wh,
@@ -151,9 +149,21 @@ def greedy_lengths(
         FORCES[: actions.size].astype(np.float64),
         np.asarray(config.state_low, np.float64),
         np.asarray(config.state_high, np.float64),
+    )
+    # every car that hits the left wall stops there, in the one state (MIN_POSITION, 0), so
+    # each network's episode from that state is run once and ends all of theirs: about a third
+    # of the steps of a learnt policy's episodes (the same lengths: the policy is deterministic)
+    from_wall = np.full((n_nets, 1), -1, np.int64)
+    wall = np.full((n_nets, 1), mc.MIN_POSITION), np.zeros((n_nets, 1))
+    _run_kernel(actions.size, *network, *wall, from_wall, from_wall[:, 0].copy())
+    lengths = np.empty(position.shape, np.int64)
+    _run_kernel(
+        actions.size,
+        *network,
         np.ascontiguousarray(position, np.float64),
         np.ascontiguousarray(velocity, np.float64),
         lengths,
+        from_wall[:, 0],
     )
     return lengths
 
@@ -249,10 +259,13 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
         position: NDArray[np.float64],
         velocity: NDArray[np.float64],
         lengths: NDArray[np.int64],
+        from_wall: NDArray[np.int64],
     ) -> None:
         """Each network's episodes from its starts, LANES at a time: a lane whose episode ends
-        takes the next start, so the lanes stay full until the starts run out. Plain IEEE
-        arithmetic (no fastmath), so the Q values do not depend on the CPU."""
+        takes the next start, so the lanes stay full until the starts run out. A car that
+        stops at the left wall ends its episode at once, from_wall[t] steps later (at most
+        MAX_STEPS), where that length is known (≥ 0). Plain IEEE arithmetic (no fastmath), so
+        the Q values do not depend on the CPU."""
         n_nets, n_episodes = position.shape
         n_hidden, width = wh.shape[1], w1.shape[1]
         p = np.zeros(LANES)
@@ -313,7 +326,10 @@ def _greedy_kernel(n_actions: int) -> Callable[..., None]:
                             best, best_q = a, q[a, lane]
                     x, speed = car_step(p[lane], v[lane], forces[best])
                     steps[lane] += 1
-                    if x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
+                    at_wall = x == mc.MIN_POSITION and speed == 0.0 and from_wall[t] >= 0
+                    if at_wall:
+                        steps[lane] = min(steps[lane] + from_wall[t], mc.MAX_STEPS)
+                    if at_wall or x >= mc.GOAL_POSITION or steps[lane] == mc.MAX_STEPS:
                         lengths[t, episode[lane]] = steps[lane]
                         steps[lane] = 0
                         if next_start < n_episodes:

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control.mountain_car import MountainCarEnv as GymMountainCar
 from gymnasium.utils.env_checker import check_env
+from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
-from sonqld.core import q_values
-from sonqld.core.network import init_layers, select
+from sonqld.core import SONQLConfig, q_values
+from sonqld.core.network import Layers, init_layers, select
 from sonqld_bench import mountain_car as bench
 from sonqld_bench.evaluation import (
     episode_lengths,
@@ -209,3 +210,41 @@ def test_the_benchmark_s_main_process_never_imports_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def pumping_network(cfg: SONQLConfig, gain: float = 200.0) -> Layers:
+    """A greedy policy that pushes the way the car moves (right when it stands still): from
+    most starts it swings up the left slope into the wall, where the car stops."""
+    (w1, b1), (w2, b2), (w3, b3) = init_layers(cfg.layer_sizes, np.random.default_rng(0))
+    for w, b in ((w1, b1), (w2, b2), (w3, b3)):
+        w[:], b[:] = 0.0, 0.0
+    w1[0, 0, 2] = gain  # u0 = sign(a)
+    w1[0, 1, 1] = gain  # u1 = sign(v)
+    w2[0, 0, :2], b2[0, 0] = gain, -1.5 * gain  # a and v both positive
+    w2[0, 1, :2], b2[0, 1] = -gain, -1.5 * gain  # both negative
+    w2[0, 2, 0] = 0.1  # a itself: the tie at v = 0 goes to the right
+    w3[0, 0, :3] = 1.0, 1.0, 0.1
+    return [(w1, b1), (w2, b2), (w3, b3)]
+
+
+def test_the_kernel_ends_episodes_at_the_wall_with_the_walls_own_length() -> None:
+    """Every car that hits the left wall stops in the same state, so the kernel runs that
+    episode once per network and ends the others there: their lengths must be those of the
+    plain step-by-step loop, on a policy that hits the wall from most starts."""
+    cfg = bench.MOUNTAIN_CAR
+    net = pumping_network(cfg)
+    p, v = fresh_starts((0, 9), 2000)
+    actions = cfg.scale_action(cfg.actions())
+
+    def policy(pp: NDArray[np.float64], vv: NDArray[np.float64]) -> NDArray[np.int64]:
+        return q_values(net, cfg.scale_state(np.stack([pp, vv], 1)), actions).argmax(1)
+
+    hit = np.zeros(p.size, bool)
+    pp, vv = p.copy(), v.copy()
+    for _ in range(mc.MAX_STEPS):
+        pp, vv, _goal = mc.step_batch(pp, vv, np.asarray(mc.ACTIONS)[policy(pp, vv)])
+        hit |= pp == mc.MIN_POSITION
+    assert hit.mean() > 0.3
+    reference = episode_lengths(policy, p, v)
+    assert reference.max() < mc.MAX_STEPS  # the wall's own episode reaches the goal
+    np.testing.assert_array_equal(greedy_lengths(net, cfg, p[None], v[None])[0], reference)
