@@ -181,6 +181,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return run_demo(args)
     if args.command == "bench":
+        from sonqld_bench import forkserver
+
+        forkserver.start()  # the workers' server loads torch while this process imports
         from sonqld_bench.run import run_mountain_car, table
 
         trials = min(args.trials, 10) if args.quick else args.trials

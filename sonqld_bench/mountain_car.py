@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, wait
@@ -32,6 +31,7 @@ from plant_sim import mountain_car as mc
 from schemas import Weights, encode
 from sonqld.core import SONQLConfig, epsilon_greedy, q_values
 from sonqld.core.network import select
+from sonqld_bench import forkserver
 from sonqld_bench.evaluation import (
     car_steps,
     episode_lengths,
@@ -262,9 +262,9 @@ def _train_chunk(args: tuple[SONQLConfig, int, int, int, int, int]) -> SonqlRun:
 
 @dataclass
 class Workers:
-    """Worker processes (spawned, one thread each) with the progress counter they share: a
-    benchmark starts them once for all its phases, since each imports torch and numba
-    (≈ 1.5 s of CPU a worker). The main process, which only schedules, imports no torch."""
+    """Worker processes (one thread each, forked from `forkserver`'s server, which has torch
+    and numba loaded) with the progress counter they share: a benchmark starts them once for
+    all its phases. The main process, which only schedules, imports no torch."""
 
     pool: ProcessPoolExecutor
     counter: Synchronized[int]
@@ -272,12 +272,17 @@ class Workers:
 
 @contextmanager
 def start_workers(n: int) -> Iterator[Workers]:
-    context = multiprocessing.get_context("spawn")
+    """`n` workers, shut down without waiting for them to exit (≈ 1 s each, torch's
+    teardown), which they do meanwhile."""
+    context = forkserver.context()
     counter = context.Value("q", 0)
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         max_workers=n, mp_context=context, initializer=_init_worker, initargs=(counter,)
-    ) as pool:
+    )
+    try:
         yield Workers(pool, counter)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def train_sonql_parallel(
