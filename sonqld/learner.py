@@ -426,9 +426,10 @@ class Learner:
                 "checkpoint %s is damaged (%s): using an older generation", bad.path, bad.reason
             )
         payload = loaded.payload
-        groups = payload.get("learnings") or [  # before pools: one learning per stream
-            {"pooled": False, "streams": [key]} for key in payload["streams"]
-        ]
+        if "learnings" in payload:  # [] when written before the first stream came
+            groups = payload["learnings"]
+        else:  # before pools: one learning per stream
+            groups = [{"pooled": False, "streams": [key]} for key in payload.get("streams", [])]
         pooled = self.cfg.learner.pool == "fleet"
         for i, group in enumerate(groups):
             keys = group["streams"]

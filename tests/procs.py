@@ -56,6 +56,17 @@ def wait_for(condition: Callable[[], bool], what: str, timeout: float = WAIT_S) 
         time.sleep(0.02)
 
 
+def loopback_session(stack: ExitStack) -> zenoh.Session:
+    """A peer session on a free loopback port, no scouting, closed when the test ends."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{free_port()}"]))
+    session = zenoh.open(conf)
+    stack.callback(session.close)
+    return session
+
+
 def rss_kib(pid: int) -> int:
     """Resident memory of a process, KiB (Linux /proc)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():

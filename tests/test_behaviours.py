@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import zenoh
+from procs import loopback_session
 
 from plant_sim.mountain_car_node import MountainCarPlant
 from schemas import Action, LearningSample, StreamId, StreamTopic, stream_key
@@ -123,21 +123,11 @@ def test_a_learner_refuses_a_stream_its_device_cannot_run() -> None:
     assert unsupported(sequential.model_copy(update={"update": "batch"}), "cuda") is None
 
 
-def _session(stack: ExitStack) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{free_port()}"]))
-    session = zenoh.open(conf)
-    stack.callback(session.close)
-    return session
-
-
 def test_the_learner_builds_each_stream_from_its_spec_and_restarts_one_whose_spec_changed(
     stack: ExitStack,
 ) -> None:
     cfg = load(CONFIG_DIR / "mountain-car.toml")
-    learner = Learner(AppConfig(), _session(stack))
+    learner = Learner(AppConfig(), loopback_session(stack))
     key = stream_key(StreamId(cfg.robot, cfg.behavior, "force"), StreamTopic.SAMPLES)
     sample = LearningSample(
         seq=0, stamp=0.0, state=[0.0, 0.0], action=1.0, reward=-1.0, next_state=[0.01, 0.0]

@@ -12,15 +12,17 @@ import numpy as np
 import pytest
 import zenoh
 from learning_defaults import dof_config, sonql_config
-from procs import STREAM, Rig, wait_for
+from procs import STREAM, Rig, loopback_session, wait_for
 
 from plant_sim.uris.config import Dof, UrisConfig
 from plant_sim.uris.node import UrisPlant
 from schemas import LearningSample, StreamTopic, Weights, decode, encode, stream_key
 from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+from sonqld.checkpoint import CheckpointStore
 from sonqld.control import check_weights
 from sonqld.core import batch_kernel
+from sonqld.learner import Learner
 from sonqld.learning import StreamLearner, stream_seed
 
 
@@ -96,7 +98,6 @@ def _digest(payload: dict[str, object]) -> str:
 
 
 def test_snapshot_restores_bit_for_bit_and_learning_goes_on_identically(tmp_path: Path) -> None:
-    from sonqld.checkpoint import CheckpointStore
 
     a = learner()
     for i in range(300):
@@ -217,3 +218,17 @@ def test_the_torch_batch_step_a_gpu_learner_runs_learns_and_checkpoints_on_the_c
     assert ln.sweep() == twin.sweep()
     assert encode(ln.weights()) == encode(twin.weights())
     check_weights(ln.weights(), ln.sonql.config)
+
+
+def test_a_checkpoint_taken_before_the_first_stream_restores_to_a_learner_of_none(
+    tmp_path: Path, stack: ExitStack
+) -> None:
+    """A learner killed before any stream came has checkpointed no learnings: the next one
+    must start from that generation (as from none), not fail on it."""
+    session = loopback_session(stack)
+    first = Learner(AppConfig(), session, store=CheckpointStore(tmp_path, keep=2))
+    written = first.checkpoint()
+    assert written is not None
+    again = Learner(AppConfig(), session, store=CheckpointStore(tmp_path, keep=2))
+    again.restore()
+    assert again.checkpoint_path == written and not again.streams
