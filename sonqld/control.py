@@ -48,8 +48,6 @@ MAX_VERSION_JUMP = 10_000
 """Weights versions one publication may skip within one learner's life (≈ 17 min at 10/s):
 a learner publishes each version in turn, so a larger jump is a forgery that would otherwise
 hold off all its real, older-numbered weights."""
-OUTPUT_BOUND_FACTOR = 10.0
-"""How far beyond the reward's own bound on |Q| an output layer may reach (`check_weights`)."""
 
 
 def capped(counts: Counter[str]) -> dict[str, int]:
@@ -74,10 +72,10 @@ def check_weights(msg: Weights, config: SONQLConfig) -> Layers:
 
     The bound comes from the network: its inputs are scaled to [-1, 1] and its hidden units
     are tanh, so the output layer's |weights| + |bias| bound |Q| itself, and a network whose
-    bound is OUTPUT_BOUND_FACTOR times what the reward allows (`SONQLConfig.q_bound`) has
-    not learnt that reward; a hidden weight beyond MAX_HIDDEN_WEIGHT turns its tanh unit
-    into a step (the learnt ones stay below 10). Finiteness needs no check here:
-    `schemas.decode` refuses NaN and inf in any number.
+    bound is beyond `SONQLConfig.output_bound` (10 times what the reward allows) has not
+    learnt that reward (SONQL keeps its own inside it); a hidden weight beyond
+    MAX_HIDDEN_WEIGHT turns its tanh unit into a step (the learnt ones stay below 10).
+    Finiteness needs no check here: `schemas.decode` refuses NaN and inf in any number.
     """
     layers = msg.to_arrays()
     sizes = config.layer_sizes
@@ -90,7 +88,7 @@ def check_weights(msg: Weights, config: SONQLConfig) -> Layers:
         raise WeightsRejected("too_large", f"|hidden weight| {hidden:.3g} > {MAX_HIDDEN_WEIGHT:g}")
     w, b = layers[-1]
     reach = float(np.abs(w).sum() + np.abs(b).sum())
-    limit = OUTPUT_BOUND_FACTOR * config.q_bound
+    limit = config.output_bound
     if not reach <= limit:
         raise WeightsRejected("too_large", f"|Q| may reach {reach:.3g} > {limit:.3g}")
     return layers

@@ -9,6 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from schemas import Weights
+from sonqld.control import check_weights
 from sonqld.core import SONQLConfig, batch_kernel, epsilon_greedy, forward_numpy, q_values
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import init_layers, select
@@ -444,3 +446,28 @@ def test_action_gap_lowers_each_target_by_beta_times_the_greedy_actions_lead() -
 def test_action_gap_needs_the_sequential_update() -> None:
     with pytest.raises(ValidationError, match="action_gap needs update='sequential'"):
         config(update="batch", action_gap=0.25)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_an_update_scales_an_output_layer_beyond_the_bound_back_inside_and_no_other(
+    kernel: str,
+) -> None:
+    """An output layer whose |w| + |b| (a bound on |k·Q|) is past `output_bound`, which a
+    daemon refuses, goes back inside with the next update, its shape kept; a network inside
+    steps exactly as it would have."""
+    cfg = config(hidden=(6,), gamma=0.9, value_scale=0.1)
+    assert cfg.output_bound == pytest.approx(10.0)
+    agent, untouched = (filled(cfg, compiled=with_kernel(kernel)) for _ in range(2))
+    with torch.no_grad():
+        agent.weights[-1][0] *= 40.0  # network 0 far beyond; network 1 as initialised
+    stepped = agent.weights[-1][0].numpy().copy()
+    agent.learn()
+    untouched.learn()
+    out = agent.weights[-1].numpy()
+    reach = np.abs(out[0]).sum()
+    assert 0.999 * cfg.output_bound < reach <= cfg.output_bound
+    assert np.corrcoef(out[0].ravel(), stepped.ravel())[0, 1] > 0.99  # scaled, not reshaped
+    np.testing.assert_array_equal(out[1], untouched.weights[-1].numpy()[1])
+    layers = select(agent.greedy_layers(), 0)
+    msg = Weights.from_arrays(layers, version=1, stamp=0.0, samples_seen=40, db_size=40)
+    check_weights(msg, cfg)  # accepted

@@ -18,6 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 MAX_HIDDEN_UNITS = 1024
 """Widest hidden layer a stream may ask for: SONQL's networks have tens of units; a spec
 asking for millions would exhaust a learner's memory."""
+OUTPUT_BOUND_FACTOR = 10.0
+"""How far beyond the reward's own bound on |k·Q| (`SONQLConfig.q_bound`) an output layer may
+reach (`SONQLConfig.output_bound`)."""
 RANGE_MARGIN = 0.1
 """Share of a range's span a sample's values may lie beyond it: real sensors overshoot a
 little (noise, a velocity estimated from clipped positions); further is a broken peer."""
@@ -220,6 +223,13 @@ class SONQLConfig(LearningSettings):
         """|k·Q| a bounded reward allows: value_scale · max |reward| / (1 - γ)."""
         reward = max(abs(self.reward_low), abs(self.reward_high))
         return self.value_scale * reward / (1.0 - self.gamma)
+
+    @property
+    def output_bound(self) -> float:
+        """The largest |w| + |b| of the output layer, a bound on |k·Q| (tanh units, inputs in
+        [-1, 1]), that a learnt network may have: OUTPUT_BOUND_FACTOR × `q_bound`. A daemon
+        refuses weights beyond it (`control.check_weights`); SONQL keeps its own inside."""
+        return OUTPUT_BOUND_FACTOR * self.q_bound
 
     @property
     def target_range(self) -> tuple[float, float]:

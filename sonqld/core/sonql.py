@@ -146,6 +146,7 @@ class SONQL:
         sizes, mean_squared = _td_summary(td, valid)
         self.updates += sizes
         self.iterations += 1
+        self._bound_output()
         self._update_average()
         return mean_squared
 
@@ -304,6 +305,25 @@ class SONQL:
                     delta = torch.bmm(delta, w.transpose(1, 2)).mul_(1.0 - h_in * h_in)
                 w.sub_(grad, alpha=c.learning_rate)
         return td
+
+    def _bound_output(self) -> None:
+        """Scale each network's output layer back to |w| + |b| ≤ `config.output_bound` where
+        an update took it beyond: its daemon would refuse such weights (`check_weights`), and
+        many updates on a few samples (a free-running learner's first seconds) can get there.
+        Scaled a hair inside (1e-5), so that float32 rounding cannot leave it a hair beyond;
+        inside the bound, as learning is once it settles, it changes nothing."""
+        bound = np.float32(self.config.output_bound * (1.0 - 1e-5))
+        if self.device.type != "cpu":
+            with torch.no_grad():
+                out = self.weights[-1]
+                reach = out.abs().sum(dim=(1, 2), keepdim=True)
+                out.mul_(torch.clamp(float(bound) / reach, max=1.0))  # inside: times 1 exactly
+            return
+        out_np = self._numpy_views()[0][-1]
+        reach_np = np.abs(out_np).sum(axis=(1, 2))
+        beyond = reach_np > bound
+        if beyond.any():
+            out_np[beyond] *= (bound / reach_np[beyond])[:, None, None]
 
     def _update_average(self) -> None:
         beta = self.config.averaging
