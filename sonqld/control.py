@@ -32,15 +32,13 @@ from schemas import LearningSample, Telemetry, Weights, WireMessage
 from sonqld.appconfig import AppConfig, Change
 from sonqld.contract import Behaviour
 from sonqld.core import Layers
-from sonqld.core.config import Ranges, SONQLConfig
+from sonqld.core.config import MAX_HIDDEN_WEIGHT, Ranges, SONQLConfig
 from sonqld.core.network import ActionInputs
 from sonqld.core.policy import epsilon_greedy_one, run_start_probability
 
 AVERAGE_WINDOW = 20
 MAX_TELEMETRY_REASONS = 60
 """Rejection reasons a telemetry message lists (its map holds at most 64); more are pooled."""
-MAX_HIDDEN_WEIGHT = 1e3
-"""Largest |weight| of a hidden layer accepted (see `check_weights`)."""
 MAX_READING_JUMP = 100
 """Readings (seq, and stamps in sample times) one reading may skip ahead of the last: more
 than `stale_after` sample times without a reading is stale, and a new count starts then."""

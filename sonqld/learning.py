@@ -205,13 +205,13 @@ class StreamLearner:
     def sweep(self) -> float | None:
         """One learning iteration over the whole database; the mean squared TD error.
 
-        A sweep that leaves a non-finite weight or loss is undone: the network and the
-        database go back to the last good sweep's, the samples taken since are dropped
-        (`dropped`, `diverged`), and None is returned. Nothing non-finite is ever published
-        or checkpointed.
+        A sweep that leaves a non-finite loss, or weights no daemon would take (`SONQL.sound`),
+        is undone: the network and the database go back to the last good sweep's, the samples
+        taken since are dropped (`dropped`, `diverged`), and None is returned. Nothing
+        non-finite or out of bounds is ever published or checkpointed.
         """
         loss = float(self.sonql.learn()[0])
-        if math.isfinite(loss) and self.sonql.finite():
+        if math.isfinite(loss) and self.sonql.sound():
             self.td_loss = loss
             self._good.keep(self.sonql)
             self._fresh = 0

@@ -129,7 +129,8 @@ def test_weights_finite_but_beyond_what_the_network_can_have_learnt_are_refused(
         check_weights(weights((hidden[0] * 1e4, hidden[1]), output), config)
 
 
-def test_a_sweep_that_goes_non_finite_is_undone_and_its_samples_dropped() -> None:
+def test_a_sweep_that_goes_out_of_bounds_is_undone_and_its_samples_dropped() -> None:
+    """An absurd step leaves hidden weights past what a daemon takes (or non-finite ones)."""
     config = sonql_config("yaw").model_copy(update={"learning_rate": 1e12})  # explodes
     ln = StreamLearner(config.model_copy(update={"learning_rate": 0.1}), seed=0)
     sample = LearningSample(
@@ -143,12 +144,11 @@ def test_a_sweep_that_goes_non_finite_is_undone_and_its_samples_dropped() -> Non
         ln.take(sample.model_copy(update={"seq": i, "state": [-0.5 * i / 3, 0.2]}), "a")
         ln.sweep()
     assert ln.diverged >= 1 and ln.dropped >= 1
-    assert ln.sonql.finite()
+    assert ln.sonql.sound()
     assert ln.db_size >= 1
     if ln.diverged == 3:  # every absurd sweep undone: the good weights are back, bit for bit
         assert all(bool((w == g).all()) for w, g in zip(ln.sonql.weights, good, strict=True))
-    msg = ln.weights()  # publishable: finite
-    assert all(np.isfinite(a).all() for layer in msg.to_arrays() for a in layer)
+    check_weights(ln.weights(), ln.sonql.config)  # publishable: finite, within the bounds
 
 
 def test_a_follower_keeps_its_source_until_its_tokens_are_gone() -> None:

@@ -18,6 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 MAX_HIDDEN_UNITS = 1024
 """Widest hidden layer a stream may ask for: SONQL's networks have tens of units; a spec
 asking for millions would exhaust a learner's memory."""
+MAX_HIDDEN_WEIGHT = 1e3
+"""Largest |weight| of a hidden layer a learnt network has: beyond it a tanh unit is a step
+(the learnt ones stay below 10). A daemon refuses weights beyond it (`control.check_weights`)."""
 OUTPUT_BOUND_FACTOR = 10.0
 """How far beyond the reward's own bound on |k·Q| (`SONQLConfig.q_bound`) an output layer may
 reach (`SONQLConfig.output_bound`)."""

@@ -32,7 +32,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from sonqld.core import batch_kernel
-from sonqld.core.config import SONQLConfig
+from sonqld.core.config import MAX_HIDDEN_WEIGHT, SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.network import Layers, init_layers
 from sonqld.core.sequential import sequential_sweep
@@ -150,9 +150,18 @@ class SONQL:
         self._update_average()
         return mean_squared
 
-    def finite(self) -> bool:
-        """Whether every weight, and its average, is a finite number."""
-        return all(bool(torch.isfinite(t).all()) for t in (*self.weights, *self.average))
+    def sound(self) -> bool:
+        """Whether every weight, and its average, is a finite number a daemon accepts: no
+        hidden one beyond MAX_HIDDEN_WEIGHT (each update keeps the output layer inside
+        `output_bound`). A NaN fails both checks."""
+        last = len(self.weights) - 1
+        return all(
+            bool(torch.isfinite(t).all())
+            if i == last
+            else float(t.abs().max()) <= MAX_HIDDEN_WEIGHT
+            for ts in (self.weights, self.average)
+            for i, t in enumerate(ts)
+        )
 
     def greedy_layers(self) -> Layers:
         """The weights the greedy policy should act on (Polyak-averaged when configured).
