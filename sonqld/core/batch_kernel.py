@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import operator
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +43,8 @@ from numba import njit
 from numba.core import config
 from numba.core.compiler_lock import global_compiler_lock
 from numpy.typing import NDArray
+
+from sonqld.core.identity import same_objects
 
 if TYPE_CHECKING:  # the tensors come in as arguments: importing this module needs no torch
     import torch
@@ -368,7 +369,7 @@ def batch_step(
     if not 0 <= n_samples <= valid.shape[1]:  # the kernel reads valid[:, :n_samples] unchecked
         raise ValueError(f"{n_samples} samples of a capacity of {valid.shape[1]}")
     arrays = (*weights, *arguments[1:6], scaled_actions)
-    if len(arrays) == len(_last_arrays) and all(map(operator.is_, arrays, _last_arrays)):
+    if same_objects(arrays, _last_arrays):
         _batch_step(*arguments)
         return td[:, :n_samples]
     _check(arguments[0], *arguments[1:6])

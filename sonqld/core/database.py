@@ -14,12 +14,13 @@ occupied prefix stays compact. An insert costs one pass over that prefix, O(size
 
 from __future__ import annotations
 
-import operator
 from typing import Any
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
+
+from sonqld.core.identity import same_objects
 
 F32 = NDArray[np.float32]
 
@@ -114,7 +115,7 @@ class SampleDatabase:
         if not 0 <= self.used <= capacity:
             raise ValueError(f"the prefix {self.used} lies outside the capacity {capacity}")
         arrays = tuple(getattr(self, name) for name in self.ARRAYS)
-        if len(arrays) == len(self._checked) and all(map(operator.is_, arrays, self._checked)):
+        if same_objects(arrays, self._checked):
             return  # the arrays checked last time (held, so no other can take their place)
         per_sample = {"state": (self.state_dim,), "next_state": (self.state_dim,)}
         per_sample["key"] = (self.state_dim + 2,)

@@ -23,7 +23,6 @@ database holds each sample's mirror image too. Both act in `observe`, before any
 
 from __future__ import annotations
 
-import operator
 from typing import Any
 
 import numpy as np
@@ -34,6 +33,7 @@ from numpy.typing import NDArray
 from sonqld.core import batch_kernel
 from sonqld.core.config import MAX_HIDDEN_WEIGHT, SONQLConfig
 from sonqld.core.database import SampleDatabase
+from sonqld.core.identity import same_objects
 from sonqld.core.network import Layers, init_layers
 from sonqld.core.sequential import sequential_sweep
 from sonqld.core.torch_network import (
@@ -351,9 +351,7 @@ class SONQL:
         or a tensor in it is replaced (as `learning` does on a restore): building them costs
         more than averaging a few hundred weights."""
         tensors = (*self.weights, *self.average)
-        if len(self._views_of) != len(tensors) or not all(
-            map(operator.is_, self._views_of, tensors)
-        ):
+        if not same_objects(self._views_of, tensors):
             views = tuple(t.numpy() for t in tensors)
             self._views = (views[: len(self.weights)], views[len(self.weights) :])
             self._views_of = tensors
