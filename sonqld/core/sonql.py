@@ -203,16 +203,11 @@ class SONQL:
                 "inputs": np.concatenate([db.state, db.action[:, :, None], ones], axis=2),
                 "next_inputs": np.concatenate([db.next_state, ones], axis=2),
                 "reward": db.reward,
-                "discount": self._discount(db.terminal, db.steps),
+                "discount": _discounts(db.terminal, db.steps, self.config.gamma),
                 "valid": db.valid,
             }
             self._arrays_key = self._database_key()
         return self._arrays
-
-    def _discount(
-        self, terminal: NDArray[np.bool_], steps: NDArray[np.int64]
-    ) -> NDArray[np.float32]:
-        return np.where(terminal, 0.0, self.config.gamma**steps).astype(np.float32)
 
     def _insert(self, *sample: Any) -> NDArray[np.int64]:
         """`db.insert`, writing the new samples into `_database_arrays` where they are current."""
@@ -429,6 +424,23 @@ def _scaled_sample(state, action, reward, next_state, steps, scaling):  # type: 
     return s, a, s_next, stored, key
 
 
+@njit(cache=True, inline="always")
+def _discount(terminal, steps, gamma):  # type: ignore[no-untyped-def]
+    """A sample's discount on its target: γ^steps (a fold of `steps` transitions), 0 where
+    it ends the episode; in float64, rounded once to float32 where it is stored."""
+    return 0.0 if terminal else gamma ** np.float64(steps)
+
+
+@njit(cache=True)
+def _discounts(terminal, steps, gamma):  # type: ignore[no-untyped-def]
+    """`_discount` of every slot of the database's arrays (T, capacity), as float32."""
+    out = np.empty(terminal.shape, np.float32)
+    for t in range(terminal.shape[0]):
+        for n in range(terminal.shape[1]):
+            out[t, n] = _discount(terminal[t, n], steps[t, n], gamma)
+    return out
+
+
 @njit(cache=True)
 def _write_inputs(slot, stored, inputs, gamma):  # type: ignore[no-untyped-def]
     """The update's arrays (`_database_arrays`) at each row's newly written slot: [s, a] into
@@ -441,7 +453,7 @@ def _write_inputs(slot, stored, inputs, gamma):  # type: ignore[no-untyped-def]
         inputs[t, n, :width] = state[t, n]
         inputs[t, n, width] = action[t, n]
         next_inputs[t, n, :width] = next_state[t, n]
-        discount[t, n] = 0.0 if terminal[t, n] else gamma ** np.float64(steps[t, n])
+        discount[t, n] = _discount(terminal[t, n], steps[t, n], gamma)
 
 
 @njit(cache=True)
