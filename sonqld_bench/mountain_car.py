@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
 from schemas import Weights, encode
-from sonqld.core import SONQLConfig, epsilon_greedy, q_values
+from sonqld.core import SONQLConfig, epsilon_greedy
 from sonqld.core.network import select
 from sonqld_bench import forkserver
 from sonqld_bench.evaluation import (
@@ -167,12 +167,11 @@ def train_sonql(
     agent = SONQL(config, n_nets=n_trials, seed=seed)
     rng = np.random.default_rng([seed, 1])
     actions = config.actions()
-    scaled_actions = config.scale_action(actions)
     state = np.stack(mc.random_starts(rng, n_trials), axis=1)  # [p, v] per trial
     steps = np.zeros(n_trials, np.int64)
     run = SonqlRun(density=config.density)
     for it in range(1, iterations + 1):
-        q = q_values(agent.online_layers(), config.scale_state(state), scaled_actions)
+        q = agent.q_values(config.scale_state(state))
         choice = epsilon_greedy(q, config.epsilon, rng)
         next_state, goal = car_steps(state, actions[choice])
         agent.observe(state, actions[choice], mc.reward(goal), next_state, goal)

@@ -348,7 +348,7 @@ def test_compiled_step_refuses_arrays_it_would_misread() -> None:
         wrong = [*args[:i], bad, *args[i + 1 :]]
         with pytest.raises(ValueError, match="the compiled step needs a C-contiguous"):
             batch_kernel.batch_step(
-                agent.weights,
+                agent._numpy_views()[0],
                 *wrong,
                 agent.db.used,
                 agent.scaled_actions_np,

@@ -9,7 +9,8 @@ import torch
 from plant_sim import mountain_car as mc
 from sonqld.core.config import SONQLConfig
 from sonqld.core.database import SampleDatabase
-from sonqld.core.sonql import SONQL, _scaled_sample, _td_summary
+from sonqld.core.network import q_values
+from sonqld.core.sonql import SONQL, _scaled_sample, _surely_within, _td_summary
 from sonqld.core.torch_network import unaugment
 from sonqld_bench.evaluation import car_steps
 
@@ -107,6 +108,38 @@ def test_replaced_weights_are_the_ones_read_and_averaged() -> None:
         torch.testing.assert_close(average, old.lerp(w, 0.1), rtol=0.0, atol=0.0)
 
 
+def test_acting_values_are_those_of_the_online_layers_as_they_change() -> None:
+    rng = np.random.default_rng(4)
+    agent = SONQL(CONFIG.model_copy(update={"mirror": False}), n_nets=4)
+    for i in range(60):
+        state = rng.uniform(CONFIG.state_low, CONFIG.state_high, (4, 3))
+        scaled = CONFIG.scale_state(state)
+        want = q_values(agent.online_layers(), scaled, CONFIG.scale_action(CONFIG.actions()))
+        assert agent.q_values(scaled).tobytes() == want.tobytes()
+        agent.observe(state, rng.uniform(-2.0, 3.0, 4), rng.uniform(-1, 1, 4), state,
+                      np.zeros(4, bool))  # fmt: skip
+        agent.learn()
+        if i == 30:  # as a restore replaces them: the next values are the new weights'
+            agent.weights = [w.clone() * 1.5 for w in agent.weights]
+
+
+def test_the_bound_is_skipped_only_where_the_float32_check_passes_too() -> None:
+    """`_bound_output` skips its numpy check where `_surely_within` says so: then that check
+    must find every network inside; near the bound, or on a NaN, it must run."""
+    rng = np.random.default_rng(5)
+    bound = np.float32(10.0)
+    verdicts = {}
+    for scale in (1e-3, 0.5, 1.0, 1.2, 3.0):
+        out = (rng.uniform(-1.0, 1.0, (200, 16, 1)) * scale).astype(np.float32)
+        verdicts[scale] = _surely_within(out, float(bound))
+        if verdicts[scale]:
+            assert (np.abs(out).sum(axis=(1, 2)) <= bound).all()
+        out[3, 0, 0] = np.nan
+        assert not _surely_within(out, float(bound))
+    assert verdicts == {1e-3: True, 0.5: True, 1.0: False, 1.2: False, 3.0: False}
+    assert not _surely_within(np.full((2, 16, 1), np.float32(10 / 16)), 10.0)  # no room left
+
+
 def test_the_compiled_car_step_is_step_batch() -> None:
     rng = np.random.default_rng(4)
     n = 20_000
@@ -158,8 +191,11 @@ def test_the_batch_step_refuses_more_samples_than_its_arrays_hold() -> None:
     for n_samples in (agent.db.capacity + 1, -1):
         with pytest.raises(ValueError, match="samples of a capacity of"):
             batch_kernel.batch_step(
-                agent.weights, *args, n_samples, agent.scaled_actions_np, *bounds
+                agent._numpy_views()[0], *args, n_samples, agent.scaled_actions_np, *bounds
             )
+    doubles = tuple(w.astype(np.float64) for w in agent._numpy_views()[0])
+    with pytest.raises(ValueError, match="layer 0: the compiled step needs a writeable"):
+        batch_kernel.batch_step(doubles, *args, 1, agent.scaled_actions_np, *bounds)
 
 
 def test_observe_refuses_a_sample_of_no_transitions() -> None:

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -333,7 +333,7 @@ def supports(weights: list[torch.Tensor]) -> bool:
 
 
 def batch_step(
-    weights: list[torch.Tensor],
+    weights: Sequence[NDArray[np.float32]],
     inputs: NDArray[np.float32],
     next_inputs: NDArray[np.float32],
     reward: NDArray[np.float32],
@@ -345,13 +345,13 @@ def batch_step(
     learning_rate: float,
     error_bound: float,
 ) -> NDArray[np.float32]:
-    """`SONQL._step` in place on `weights` over the samples [:, :n_samples] of the arrays
-    (each (T, capacity, ...): inputs [s, a, 1], next_inputs [s', 1]); returns the TD errors
-    (T, n_samples), zero where not valid, unclipped (`error_bound` bounds them in the gradient
-    only)."""
+    """`SONQL._step` in place on `weights` (the augmented layers' numpy views) over the
+    samples [:, :n_samples] of the arrays (each (T, capacity, ...): inputs [s, a, 1],
+    next_inputs [s', 1]); returns the TD errors (T, n_samples), zero where not valid,
+    unclipped (`error_bound` bounds them in the gradient only)."""
     td = np.zeros(valid.shape, np.float32)
     arguments = (
-        tuple(w.numpy() for w in weights),
+        tuple(weights),
         inputs,
         next_inputs,
         reward,
@@ -368,7 +368,7 @@ def batch_step(
     global _last_arrays
     if not 0 <= n_samples <= valid.shape[1]:  # the kernel reads valid[:, :n_samples] unchecked
         raise ValueError(f"{n_samples} samples of a capacity of {valid.shape[1]}")
-    arrays = (*weights, *arguments[1:6], scaled_actions)
+    arrays = (*arguments[0], *arguments[1:6], scaled_actions)
     if same_objects(arrays, _last_arrays):
         _batch_step(*arguments)
         return td[:, :n_samples]
@@ -413,6 +413,17 @@ def _check(
             raise ValueError(
                 f"{name}: the compiled step needs a C-contiguous {np.dtype(dtype)} array "
                 f"{shape}, got {a.dtype} {a.shape}"
+            )
+    for i, w in enumerate(weights):
+        if (
+            w.dtype != np.float32
+            or w.ndim != 3
+            or not w.flags.c_contiguous
+            or not w.flags.writeable
+        ):
+            raise ValueError(
+                f"layer {i}: the compiled step needs a writeable C-contiguous float32 array "
+                f"(trials, in + 1, out), got {w.dtype} {w.shape}"
             )
     chained = all(a.shape[2] == b.shape[1] for a, b in itertools.pairwise(weights))
     if not chained or weights[-1].shape[2] != 1 or {w.shape[0] for w in weights} != {n_nets}:

@@ -34,7 +34,7 @@ from sonqld.core import batch_kernel
 from sonqld.core.config import MAX_HIDDEN_WEIGHT, SONQLConfig
 from sonqld.core.database import SampleDatabase
 from sonqld.core.identity import same_objects
-from sonqld.core.network import Layers, init_layers
+from sonqld.core.network import Layers, init_layers, q_values
 from sonqld.core.sequential import sequential_sweep
 from sonqld.core.torch_network import (
     augment,
@@ -42,6 +42,7 @@ from sonqld.core.torch_network import (
     q_all_actions,
     unaugment,
     unaugment_arrays,
+    unaugment_views,
 )
 
 
@@ -88,6 +89,10 @@ class SONQL:
         """`_database_key()` when `_arrays` were last current."""
         self._views_of: tuple[torch.Tensor, ...] = ()
         self._views: tuple[tuple[NDArray[np.float32], ...], ...] = ((), ())
+        self._online_of: tuple[NDArray[np.float32], ...] = ()
+        self._online: tuple[Layers, Layers] = ([], [])
+        """`q_values`' layers: views of the weights `_online_of`, unaugmented, and C-contiguous
+        copies of them, the operands `online_layers` gives the forward pass."""
         self.iterations = 0
         self.updates = np.zeros(n_nets, np.int64)
         """Per learner: samples back-propagated so far (the paper's "NN updates")."""
@@ -181,6 +186,23 @@ class SONQL:
             return unaugment(self.weights)
         return unaugment_arrays(self._numpy_views()[0])
 
+    def q_values(self, scaled_state: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Q(s, a) of every action under the online weights, one state a learner (T, S) →
+        (T, A): `network.q_values(self.online_layers(), ...)`'s float32 values, the layers
+        copied into arrays kept between calls (built anew, they cost a third of acting's time
+        in the benchmark's loop). The arrays are refreshed on the next call: not for keeping."""
+        if self.device.type != "cpu":
+            return q_values(self.online_layers(), scaled_state, self.scaled_actions_np)
+        views = self._numpy_views()[0]
+        if not same_objects(self._online_of, views):
+            unaugmented = unaugment_views(views)
+            self._online = (unaugmented, [(w.copy(), b.copy()) for w, b in unaugmented])
+            self._online_of = views
+        for (w_from, b_from), (w, b) in zip(*self._online, strict=True):
+            np.copyto(w, w_from)
+            np.copyto(b, b_from)
+        return q_values(self._online[1], scaled_state, self.scaled_actions_np)
+
     def _database_key(self) -> tuple[int, ...]:
         db = self.db
         arrays = (db.state, db.action, db.reward, db.next_state, db.terminal, db.steps, db.valid)
@@ -237,7 +259,8 @@ class SONQL:
             a, c = self._database_arrays(), self.config
             arrays = (a["inputs"], a["next_inputs"], a["reward"], a["discount"], a["valid"])
             bounds = (c.target_range, c.learning_rate, c.error_bound)
-            td = batch_kernel.batch_step(self.weights, *arrays, n, self.scaled_actions_np, *bounds)
+            weights = self._numpy_views()[0]
+            td = batch_kernel.batch_step(weights, *arrays, n, self.scaled_actions_np, *bounds)
             return td, a["valid"][:, :n]
         batch = self._database_tensors(n)
         td_t = self._step(
@@ -324,6 +347,8 @@ class SONQL:
                 out.mul_(torch.clamp(float(bound) / reach, max=1.0))  # inside: times 1 exactly
             return
         out_np = self._numpy_views()[0][-1]
+        if _surely_within(out_np, float(bound)):
+            return
         reach_np = np.abs(out_np).sum(axis=(1, 2))
         beyond = reach_np > bound
         if beyond.any():
@@ -454,6 +479,24 @@ def _write_inputs(slot, stored, inputs, gamma):  # type: ignore[no-untyped-def]
         inputs[t, n, width] = action[t, n]
         next_inputs[t, n, :width] = next_state[t, n]
         discount[t, n] = _discount(terminal[t, n], steps[t, n], gamma)
+
+
+@njit(cache=True)
+def _surely_within(out, bound):  # type: ignore[no-untyped-def]
+    """Whether every network's Σ |w| + |b| (out: (T, in + 1, 1)) lies so far below `bound`
+    that its float32 sum (`_bound_output`'s, whatever its order) does too: summed in float64,
+    with room for float32's rounding of n terms, n · 2⁻²³ relative. One call where numpy's
+    reduction, comparison and test cost four; False sends the caller to that exact check."""
+    n_nets, n_in, n_out = out.shape
+    room = 1.0 + n_in * n_out * 2.0**-23
+    for t in range(n_nets):
+        reach = 0.0
+        for i in range(n_in):
+            for o in range(n_out):
+                reach += abs(np.float64(out[t, i, o]))
+        if not reach * room <= bound:  # NaN: not within
+            return False
+    return True
 
 
 @njit(cache=True)

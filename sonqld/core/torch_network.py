@@ -64,14 +64,20 @@ def unaugment(augmented: list[torch.Tensor]) -> Layers:
     return unaugment_arrays([wa.detach().cpu().numpy() for wa in augmented])
 
 
-def unaugment_arrays(augmented: Sequence[NDArray[np.float32]]) -> Layers:
-    """`unaugment` of the augmented layers as numpy arrays (T, in + 1, out)."""
+def unaugment_views(augmented: Sequence[NDArray[np.float32]]) -> Layers:
+    """The (W, b) layers of augmented numpy arrays (T, in + 1, out), as views of them."""
     layers: Layers = []
     for i, a in enumerate(augmented):
         if i < len(augmented) - 1:
-            a = a[:, :, :-1]
-        layers.append((np.ascontiguousarray(np.swapaxes(a[:, :-1], 1, 2)), a[:, -1].copy()))
+            a = a[:, :, :-1]  # not the constant unit
+        layers.append((np.swapaxes(a[:, :-1], 1, 2), a[:, -1]))
     return layers
+
+
+def unaugment_arrays(augmented: Sequence[NDArray[np.float32]]) -> Layers:
+    """`unaugment` of the augmented layers as numpy arrays (T, in + 1, out): C-contiguous
+    copies."""
+    return [(np.ascontiguousarray(w), b.copy()) for w, b in unaugment_views(augmented)]
 
 
 def forward_augmented(weights: list[torch.Tensor], inputs: torch.Tensor) -> list[torch.Tensor]:
