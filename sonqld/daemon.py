@@ -513,6 +513,8 @@ class Daemon:
         for dof, t in decision.telemetry.items():
             self._telemetry[dof].put(encode(t))
         now = time.monotonic()
+        for gate in self.learners.values():
+            gate.expire(now)
         if self._watchdog_ping is not None and now - self._last_ping >= self._watchdog_ping:
             notify(watchdog=True)
             self._last_ping = now

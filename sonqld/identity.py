@@ -113,6 +113,8 @@ HOLD_S = 5.0
 """Seconds a message that outran its publisher's token is held for it (`Gate`)."""
 HOLD_MAX = 1024
 """Messages held per source at most; older ones are dropped first."""
+HOLD_SOURCES = 64
+"""Token-less sources held for at once; a message of one more is refused at once."""
 
 
 class Gate:
@@ -121,7 +123,11 @@ class Gate:
     Tokens and data travel apart: the first messages of a new daemon or learner can come
     before its token, and an advanced subscriber does not deliver the same sample twice, so
     refusing them would lose them. They wait here (at most HOLD_S, HOLD_MAX per source) and go
-    on, in order, when the token comes; what no token claims is refused in the end.
+    on, in order, when the token comes; what no token claims is refused in the end. A message
+    the gate would refuse even with its token (another source is followed and lives) waits
+    too, as its verdict only (not its payload): a standby peer restarted beside the followed
+    one is then judged as the peer it is, not as a stranger. `expire` refuses what waited too
+    long where no message comes to do it.
     """
 
     def __init__(self, follower: Follower) -> None:
@@ -141,19 +147,30 @@ class Gate:
         if admitted:
             deliver(new)
             return
-        if not (self.follower.need_token and self.follower.would_follow(source)):
+        if not self.follower.need_token or self.follower.has_token(source):
             refuse()
             return
+
+        def offer_again() -> None:
+            self.offer(source, time.monotonic(), deliver, refuse)
+
+        # where its token will not make it followed, only the verdict waits
+        retry = offer_again if self.follower.would_follow(source) else refuse
         with self._lock:
             self._expire(now)
-            held = self._held.setdefault(source, deque(maxlen=HOLD_MAX))
-            if len(held) == HOLD_MAX:
-                held[0][2]()
-
-            def retry() -> None:
-                self.offer(source, time.monotonic(), deliver, refuse)
-
-            held.append((now, retry, refuse))
+            came = self.follower.has_token(source)  # since the look above: `up` is done
+            held = self._held.get(source)
+            if not came and held is None and len(self._held) >= HOLD_SOURCES:
+                refuse()
+                return
+            if not came:
+                if held is None:
+                    held = self._held[source] = deque(maxlen=HOLD_MAX)
+                if len(held) == HOLD_MAX:
+                    held[0][2]()
+                held.append((now, retry, refuse))
+                return
+        retry()
 
     def up(self, source: str) -> None:
         self.follower.up(source)
@@ -164,6 +181,11 @@ class Gate:
 
     def gone(self, source: str) -> None:
         self.follower.gone(source)
+
+    def expire(self, now: float) -> None:
+        """Refuse what has waited more than HOLD_S for its token (a peer's periodic call)."""
+        with self._lock:
+            self._expire(now)
 
     def _expire(self, now: float) -> None:
         for source in list(self._held):

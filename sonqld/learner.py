@@ -597,6 +597,8 @@ class Learner:
                 self._reload()
             now = time.monotonic()
             if now - last_stats >= self.cfg.learner.stats_period:
+                for gate in list(self.daemons.values()):
+                    gate.expire(now)
                 self._stats(now - last_stats)
                 last_stats = now
             if now - last_checkpoint >= self.cfg.learner.checkpoint_period:

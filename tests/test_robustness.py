@@ -239,9 +239,16 @@ def test_a_gate_holds_what_outran_its_publishers_token_and_refuses_the_rest() ->
     gate.up("daemon")
     assert got == [("spec", True), ("sample 0", False)]  # in order, once the token came
     offer("daemon", "sample 1", 0.2)
-    offer("forger", "forged", 0.3)  # the followed daemon lives: refused at once
-    assert got[-1] == ("sample 1", False) and refused == ["forged"]
+    offer("forger", "forged", 0.3)  # the followed daemon lives: its verdict waits...
+    offer("standby", "standby's", 0.3)  # ...as a standby peer's, whose token is on its way
+    assert got[-1] == ("sample 1", False) and refused == []
+    gate.up("standby")  # judged as the peer it is: not followed, its own refusal
+    assert refused == ["standby's"]
+    gate.expire(0.3 + HOLD_S + 0.1)  # no token came for the forger
+    assert refused == ["standby's", "forged"]
+    offer("standby", "standby's again", 6.0)  # with its token: refused at once
+    assert refused[-1] == "standby's again"
     gate.gone("daemon")
-    offer("nobody", "unclaimed", 1.0)  # held for a token that never comes...
-    offer("nobody", "later", 1.0 + HOLD_S + 0.1)  # ...and refused when it is too old
-    assert refused == ["forged", "unclaimed"]
+    offer("nobody", "unclaimed", 7.0)  # held for a token that never comes...
+    offer("nobody", "later", 7.0 + HOLD_S + 0.1)  # ...and refused when it is too old
+    assert refused[-1] == "unclaimed" and got[-1] == ("sample 1", False)
