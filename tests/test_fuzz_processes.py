@@ -22,6 +22,7 @@ from procs import ROBOT, Rig, wait_for
 
 from schemas import DECODE_REASONS, PlantTopic, plant_key
 from sonqld import admin
+from sonqld.identity import HOLD_S
 
 
 def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
@@ -54,9 +55,15 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
         assert proc.poll() is None, f"{role} died:\n{rig.log(role)[-2000:]}"
     t = seen.last("telemetry")
     assert t.tick > ticks + 30, "the control loop stalled"
-    rejected = t.rejections
-    # The hub is nobody the processes follow: its payloads are refused before decoding.
-    assert rejected["sensors:foreign_source"] > 20 and rejected["weights/yaw:foreign_source"] > 20
+
+    def refused(key: str) -> int:
+        return seen.last("telemetry").rejections.get(key, 0)
+
+    # The hub is nobody the processes follow: its payloads are refused before decoding; its
+    # weights once no token of its comes to claim them (HOLD_S), as a late peer's could.
+    assert refused("sensors:foreign_source") > 20
+    wait_for(lambda: refused("weights/yaw:foreign_source") > 20, "the weights refused", HOLD_S + 5)
+    rejected = seen.last("telemetry").rejections
     decoded = [r for r in rejected if r.split(":")[-1] in DECODE_REASONS]
     assert not [r for r in decoded if r.startswith(("sensors:", "weights/"))], rejected
     with seen.lock:
@@ -66,9 +73,17 @@ def test_fuzzing_every_subscribed_key_crashes_nothing_and_is_counted(
     limits = {d: spec.action_high for d, spec in rig.cfg.behaviour().dofs.items()}
     for c in commands:
         assert all(abs(v) <= limits[d] for d, v in c.setpoints.items()), c
-    (learner,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
-    text = str(learner.status["rejections"])
-    assert "samples:foreign_source" in text and "spec:foreign_source" in text, text
+
+    def learner_refused() -> str:
+        (learner,) = [r for r in rig.admin("status") if r.status["role"] == "learner"]
+        return str(learner.status["rejections"])
+
+    wait_for(
+        lambda: all(f"{k}:foreign_source" in learner_refused() for k in ("samples", "spec")),
+        "the learner's refusals",
+        HOLD_S + 5,
+    )
+    text = learner_refused()
     assert "spec_changed" not in text, text  # no fuzzed spec restarted the stream
     assert "admin/status:" in text or "admin/status:" in str(rejected)
     plant_log = rig.log("plant")
