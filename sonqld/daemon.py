@@ -75,6 +75,10 @@ from sonqld.sdnotify import notify, watchdog_interval
 log = logging.getLogger("sonqld.daemon")
 
 _POLICIES = {"fifo": "SCHED_FIFO", "rr": "SCHED_RR"}
+LOOP_TIMER_RESOLUTION = 0.001
+"""asyncio's timers wake up to this late: its epoll selector rounds each timeout up to a whole
+ms (`bench/loop_timer.py`: 0.65 ms late at p50, 1.1 at p99). A clocked tick's timer is set this
+much before the tick is to start waiting; the wait itself (`threading.Event`) is precise."""
 _MCL_CURRENT_FUTURE = 3
 
 
@@ -529,18 +533,20 @@ class Daemon:
 class ClockedDriver:
     """Real and scaled time: one tick per period on the daemon's clock (`sonqld.clock`).
 
-    The loop sleeps (`loop.call_at`) until `spin` before the expected arrival, so Zenoh's
-    callbacks are served meanwhile, then parks in the tick, blocked on an event (the GIL
-    released), at most `wait` past the expected arrival. While it is parked nothing else
-    touches the daemon's state, so the reading's own Zenoh thread, which has just decoded it,
-    runs the tick there and then (`arrived`): sense, act, command, samples, with no hand-over
-    between threads before the command. The loop's thread then wakes, publishes the telemetry
-    once the tick and its next timer are done, and schedules the next tick. `rehearse` before
-    the expected arrival, the parked loop runs the tick's pure work once (`Daemon.rehearse`),
-    so that the tick finds its code and data warm. If the reading is not there when the wait
-    ends, the loop's thread ticks on the newest one itself, or on none. A tick with no new
-    reading does nothing; `stale_after` sample times without one is stale. A reading outside
-    any tick's wait gets a tick of its own on the loop at once.
+    The loop sleeps (`loop.call_at`, its timer set `LOOP_TIMER_RESOLUTION` early) until `spin`
+    before the expected arrival, so Zenoh's callbacks are served meanwhile, then parks in the
+    tick, blocked on an event (the GIL released), at most `wait` past the expected arrival.
+    While it is parked nothing else touches the daemon's state, so the reading's own Zenoh
+    thread, which has just decoded it, runs the tick there and then (`arrived`): sense, act,
+    command, samples, with no hand-over between threads before the command. The loop's thread
+    then wakes, publishes the telemetry once the tick and its next timer are done, and
+    schedules the next tick. `rehearse` before the expected arrival, the parked loop runs the
+    tick's pure work once (`Daemon.rehearse`), so that the tick finds its code and data warm.
+    If the reading is not there when the wait ends, the loop's thread ticks on the newest one
+    itself, or on none. A tick with no new reading does nothing; `stale_after` sample times
+    without one is stale. A reading outside any tick's wait gets a tick of its own on the loop
+    at once; if it came in the half period before its tick's timer fired, that timer's tick
+    does not wait for another.
     """
 
     def __init__(self, daemon: Daemon) -> None:
@@ -595,11 +601,26 @@ class ClockedDriver:
         self._schedule(self.clock.start(arrival))
 
     def _schedule(self, expected: float) -> None:
-        self._timer = self.d.loop.call_at(self.clock.wake(expected), self._tick, expected)
+        wake = self.clock.wake(expected) - LOOP_TIMER_RESOLUTION
+        self._timer = self.d.loop.call_at(wake, self._tick, expected)
 
     def _tick(self, expected: float) -> None:
         """Wait for the reading expected now (ticked on by Zenoh's thread if it comes), else
-        tick on the newest one; publish the telemetry later, schedule the next tick."""
+        tick on the newest one; publish the telemetry later, schedule the next tick. A reading
+        that came before this timer fired has had its tick already (`_late_tick`): no wait."""
+        latest = self._latest
+        served = (
+            latest is not None
+            and latest is self._used
+            and latest[1] >= expected - self.clock.period / 2
+        )
+        start = time.monotonic() if served else self._wait_and_tick(expected)
+        if start - self.d.last_valid >= self.d.cfg.daemon.stale_after * self.clock.period:
+            self.d.stale(time.monotonic() - expected)
+        self._schedule(self.clock.advance(time.monotonic()))
+
+    def _wait_and_tick(self, expected: float) -> float:
+        """The parked tick: wait, rehearse, tick (here or on Zenoh's thread); when it started."""
         limit = self.clock.limit(expected)
         with self._window:
             self._ran = None
@@ -635,9 +656,7 @@ class ClockedDriver:
             self.d.loop.call_soon(self._late_tick)
         if ran.decision is not None:
             self.d.loop.call_soon(self.d.publish_telemetry, ran.decision)
-        if ran.start - self.d.last_valid >= self.d.cfg.daemon.stale_after * self.clock.period:
-            self.d.stale(time.monotonic() - expected)
-        self._schedule(self.clock.advance(time.monotonic()))
+        return ran.start
 
     def _late_tick(self) -> None:
         """A reading that came while no tick waited (late, or early): use it now."""

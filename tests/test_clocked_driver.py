@@ -150,6 +150,25 @@ def test_a_reading_there_before_the_tick_is_ticked_on_by_the_loop(
     driver.close()
 
 
+def test_a_reading_ticked_on_before_the_tick_woke_is_not_waited_for_again(
+    loop: asyncio.AbstractEventLoop,
+) -> None:
+    """asyncio runs the late tick that Zenoh's thread queued before the tick's own timer, once
+    the timer fires late; that tick then neither waits its 2 s nor counts a tick on nothing."""
+    daemon = FakeDaemon(loop)
+    driver, expected = started(daemon)
+    daemon.current = "early"
+    driver.arrived("early", time.monotonic(), "plant")
+    drain(loop)  # the late tick, first
+    assert daemon.acted == [(threading.get_ident(), "early")]
+    begin = time.monotonic()
+    driver._tick(expected)
+    assert time.monotonic() - begin < 1.0
+    assert len(daemon.ticks) == 1 and len(daemon.acted) == 1
+    assert driver.clock.k == 1  # the next tick is scheduled, a period on
+    driver.close()
+
+
 def test_no_reading_in_the_wait_is_a_tick_on_nothing(loop: asyncio.AbstractEventLoop) -> None:
     daemon = FakeDaemon(loop)
     daemon.cfg.daemon.realtime.wait = 0.02
