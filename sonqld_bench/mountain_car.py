@@ -50,18 +50,21 @@ MOUNTAIN_CAR = SONQLConfig(
     action_high=1.0,
     n_actions=3,
     hidden=(15, 15),
-    gamma=0.95,
+    gamma=0.975,
+    value_scale=0.5,
     epsilon=0.3,
     density=0.075,
-    learning_rate=1.2e-3,
+    learning_rate=6e-4,
     averaging=0.999,
     td_clip=0.3,
 )
-"""The paper's SONQL settings for the mountain car (τ 0.075 gives ≈470 samples at 20k
-iterations), in batch mode with α 1.2e-3, the greedy policy on weights averaged over the last
-≈1000 iterations (it damps the late chatter of the greedy policy) and TD errors clipped to
+"""The paper's SONQL network, ε and database for the mountain car (τ 0.075 gives ≈470 samples
+at 20k iterations), in batch mode with α 6e-4, the greedy policy on weights averaged over the
+last ≈1000 iterations (it damps the late chatter of the greedy policy) and TD errors clipped to
 ±0.3 in the gradient (the Huber loss: it stops the late collapses of about one trial in a
-hundred, and lets α be larger). See docs/results.md."""
+hundred). γ 0.975, not the paper's 0.95: every γ gives the same optimal (minimum-time) policy,
+but with a longer horizon a step saved far from the goal is worth more, so the learnt Q orders
+the actions there better. The network fits 0.5·Q, as large as 0.95's Q. See docs/results.md."""
 
 DATABASE_DENSITIES = {"d470": 0.075, "d280": 0.096, "d150": 0.132, "d85": 0.169, "d1": 10.0}
 """τ for each database size of the paper's ablation (d1: every sample evicts all others),

@@ -21,8 +21,9 @@ UPDATE_BUDGET = 8_000_000
 D1_ITERATIONS = 40_000
 """D = 1 would need 8e6 iterations for the same budget (hours): 40,000 show it not learning."""
 QUICK_ITERATIONS = 12_000
-"""The quick run's SONQL iterations: the 100-trial curve is nearly flat from there (52.1 at
-12,000, 51.6 at 20,000 on 500-episode evaluations, docs/results-data/mountain-car.json)."""
+"""The quick run's SONQL iterations: the 100-trial curve is within about a step of its end
+from there (51.8 at 12,000, 50.5 at 20,000 on 500-episode evaluations,
+docs/results-data/mountain-car.json)."""
 QUICK_GRID_SIZES = GRID_SIZES[:-1]
 """The quick run's optimum stops at the 801² grid (its 10k-start average equals the 1601²
 one's to three decimals, 48.880), scores only that grid's policy and skips the 100k-start

@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 from numpy.typing import NDArray
 
 from plant_sim import mountain_car as mc
+from sonqld.appconfig import CONFIG_DIR, load
 from sonqld.core import SONQLConfig, q_values
 from sonqld.core.network import Layers, init_layers, select
 from sonqld_bench import mountain_car as bench
@@ -122,6 +123,13 @@ def test_the_kernels_wide_tanh_is_rational_tanh_bit_for_bit() -> None:
     x = np.concatenate([rng.normal(0, 3, 4000), [0.0, -0.0, 1e-30, -1e-30, 7.9, -7.9, 50, -50]])
     x = np.resize(x, -(-x.size // TANH_WIDTH) * TANH_WIDTH).astype(np.float32)
     np.testing.assert_array_equal(wide(x).view(np.int32), scalar(x).view(np.int32))
+
+
+def test_the_daemons_mountain_car_learns_with_the_benchmarks_settings() -> None:
+    """deploy/config/mountain-car.toml spells out the benchmark's SONQLConfig for a tool that
+    drives the car over Zenoh: the two must not drift apart."""
+    cfg = load(CONFIG_DIR / "mountain-car.toml")
+    assert cfg.sonql(cfg.behaviour(), "force") == bench.MOUNTAIN_CAR
 
 
 def test_more_actions_than_the_car_has_forces_is_an_error() -> None:
