@@ -368,7 +368,7 @@ def batch_step(
     global _last_arrays
     if not 0 <= n_samples <= valid.shape[1]:  # the kernel reads valid[:, :n_samples] unchecked
         raise ValueError(f"{n_samples} samples of a capacity of {valid.shape[1]}")
-    arrays = (*arguments[0], *arguments[1:6], scaled_actions)
+    arrays = (*weights, inputs, next_inputs, reward, discount, valid, scaled_actions)
     if same_objects(arrays, _last_arrays):
         _batch_step(*arguments)
         return td[:, :n_samples]
