@@ -14,7 +14,12 @@ that probe; on a shared VM the probe's p99 is often above the targets by itself.
 are `time.monotonic()`, so the late ticks that overlap a late wake-up of the probe (a stall of
 the machine, not of the daemon) are counted apart (`late_ticks`).
 
-    .venv/bin/python bench/realtime.py --ticks 10000 --out bench-out/realtime
+`--reserve-core N` gives the daemon a core of its own, as a real-time deployment would
+(`isolcpus`, a cpuset, systemd's `CPUAffinity=`): the daemon and the probe on core N
+(`daemon.realtime.cpus`), the hog, the plant and the learner on the others. The load is the
+same; only where it runs changes.
+
+    .venv/bin/python bench/realtime.py --ticks 10000 --out bench-out/realtime [--reserve-core 1]
 """
 
 from __future__ import annotations
@@ -44,9 +49,19 @@ def hog() -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-def wake_probe(period: float, stop: Event, out: Path) -> None:
+def idler(cpus: set[int]) -> subprocess.Popen[bytes]:
+    """A spinner at SCHED_IDLE on `cpus`: any other thread takes the core from it at once, and
+    the core never halts (on a VM a halted vCPU's wake-up costs a trip through the host)."""
+    spin = f"import os; os.sched_setaffinity(0, {sorted(cpus)})\n"
+    spin += "os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\nwhile True: pass"
+    return subprocess.Popen([sys.executable, "-c", spin])
+
+
+def wake_probe(period: float, stop: Event, out: Path, cpus: set[int] | None) -> None:
     """Sleep to each deadline until `stop`; write each wake-up's [deadline, lateness] (s) to
     `out` (deadlines on `time.monotonic()`, the clock of the daemon's `tick_start`)."""
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBE_PRIORITY))
     except (AttributeError, PermissionError) as exc:
@@ -93,14 +108,39 @@ def main() -> None:
         help="JSON merged over the config's top-level tables as `sonqld.appconfig.load` merges "
         '(a nested table replaces the file\'s), e.g. \'{"daemon": {"stale_after": 3}}\'',
     )
+    ap.add_argument(
+        "--reserve-core",
+        type=int,
+        help="the daemon (and the probe) alone on this core, everything else on the others",
+    )
+    ap.add_argument(
+        "--keep-awake",
+        action="store_true",
+        help="with --reserve-core: a SCHED_IDLE spinner keeps that core from halting",
+    )
     args = ap.parse_args()
+    if args.keep_awake and args.reserve_core is None:
+        raise SystemExit("--keep-awake needs --reserve-core")
+    everything = os.sched_getaffinity(0)
+    reserved = None if args.reserve_core is None else {args.reserve_core}
+    if reserved is not None and not (reserved < everything):
+        raise SystemExit(
+            f"--reserve-core {args.reserve_core}: not one of CPUs {everything} "
+            "with another left for the rest"
+        )
     minutes = args.ticks * PERIOD_S / 60.0
     period_ms = PERIOD_S / args.time_scale * 1e3
     args.out.mkdir(parents=True, exist_ok=True)
     probe_file = args.out / "wake_probe.json"
     stop = multiprocessing.Event()
-    probe = multiprocessing.Process(target=wake_probe, args=(period_ms / 1e3, stop, probe_file))
+    probe = multiprocessing.Process(
+        target=wake_probe, args=(period_ms / 1e3, stop, probe_file, reserved)
+    )
+    if reserved is not None:  # the hogs, the plant and the learner inherit it
+        os.sched_setaffinity(0, everything - reserved)
     hogs = [hog() for _ in range(args.hogs)]
+    if args.keep_awake and reserved is not None:
+        hogs.append(idler(reserved))
     before = cpu_times()
     try:
         config = args.out / "bench-config.json"  # the learner free-running, saturating a core
@@ -109,6 +149,10 @@ def main() -> None:
         learner = {"sweeps_per_sample": None} | args.override.get("learner", {})
         overrides = args.override | {"learner": learner}
         free = load(CONFIG_DIR / "uris-yaw.toml", overrides)
+        if reserved is not None:
+            realtime = free.daemon.realtime.model_copy(update={"cpus": sorted(reserved)})
+            daemon = free.daemon.model_copy(update={"realtime": realtime})
+            free = free.model_copy(update={"daemon": daemon})
         config.write_text(free.model_dump_json())
         argv = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
         argv += ["--config", str(config.resolve())]
@@ -134,6 +178,8 @@ def main() -> None:
         "time_scale": args.time_scale,
         "period_ms": period_ms,
         "hogs": args.hogs,
+        "reserved_core": args.reserve_core,
+        "keep_awake": args.keep_awake,
         "realtime": rt,
         "learner_sweeps_per_s": {
             k: s["sweeps_per_s"] for k, s in summary["run"]["learner"].items()
