@@ -82,7 +82,8 @@ class RealtimeConfig(Strict):
         ge=0,
         le=0.05,
         description="wall s before a reading's expected arrival at which the daemon rehearses "
-        "the tick's pure work on the last reading (decode, checks, forward pass, encode), so "
+        "the tick's pure work on the last reading (decode, checks, a sample, forward pass, "
+        "ε-greedy choice, a command, encode), so "
         "the tick finds it in the caches (on a VM a call idle 10 ms costs ≈ 10× a warm one); "
         "0: never",
     )

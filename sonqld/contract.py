@@ -197,4 +197,5 @@ class Behaviour(ABC):
     def command(
         self, setpoints: dict[str, float], seq: int, stamp: float, ttl: float
     ) -> WireMessage:
-        """The plant's command for the clamped `setpoints`, valid `ttl` s after `stamp`."""
+        """The plant's command for the clamped `setpoints`, valid `ttl` s after `stamp`. Pure:
+        the rehearsal also builds one (as `check`)."""

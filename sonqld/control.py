@@ -163,6 +163,8 @@ class Controller:
         self._refused = refused
         self.behaviour = behaviour
         self.rng = np.random.default_rng(cfg.daemon.seed if seed is None else seed)
+        self._rehearsal_rng = np.random.default_rng(0)
+        """The rehearsal's draws: the tick's own stream (`rng`) stays as it would be."""
         self.learnt: dict[str, _Learnt] = {}
         for dof in cfg.learnt(behaviour):
             sc = cfg.sonql(behaviour, dof)
@@ -303,12 +305,34 @@ class Controller:
         return samples
 
     def rehearse(self, reading: Any) -> None:
-        """The tick's pure work on `reading`, nothing kept: the behaviour's check and each
-        learnt network's Q-values for the current state (`Daemon.rehearse`)."""
+        """The tick's pure work on `reading`, nothing kept (`Daemon.rehearse`): the behaviour's
+        check; per learnt DOF the range check and the sample a tick builds, and the Q-values
+        and ε-greedy choice in the current state (with draws of the rehearsal's own); the
+        command of the safe set-points. What it cannot rehearse is the behaviour's `sense`,
+        `reference` and `guard`, which may keep state."""
         self.behaviour.check(reading)
         for slot in self.learnt.values():
-            if slot.layers is not None and slot.state is not None:
-                slot.inputs.q_values(slot.layers, slot.config.scale_one_state(slot.state))
+            if slot.state is None:
+                continue
+            reward = 0.0 if slot.reward is None else slot.reward
+            slot.ranges.out_of_range(slot.state, None, reward, ())
+            action = float(slot.actions[0]) if slot.executed is None else slot.executed
+            state = list(slot.state)
+            LearningSample(
+                seq=slot.seq,
+                stamp=0.0,
+                state=state,
+                action=action,
+                reward=reward,
+                next_state=state,
+                terminal=False,
+            )
+            if slot.layers is not None:
+                q = slot.inputs.q_values(slot.layers, slot.config.scale_one_state(slot.state))
+                start = run_start_probability(slot.epsilon, slot.hold)
+                epsilon_greedy_one(q, start, self._rehearsal_rng)
+        safe = {d: s.safe_action for d, s in self.behaviour.dofs.items()}
+        self.behaviour.command(safe, self.command_seq, 0.0, self.cfg.sample_time)
 
     def act(self, lateness: float) -> Decision:
         """Phase 4 on the last sensed reading: propose, arbitrate, command, report."""

@@ -502,9 +502,10 @@ class Daemon:
         self._cmd.put(encode(decision.command))
 
     def rehearse(self) -> None:
-        """The tick's pure work on the last valid reading, its result dropped: decode, the
-        behaviour's check, each network's forward pass, the last command's encoding. Run just
-        before a reading is due, it brings that code and data back into the caches."""
+        """The tick's pure work on the last valid reading, its result dropped: decode, then
+        `Controller.rehearse` (checks, a sample, each network's forward pass and ε-greedy
+        choice, a command), the last command's encoding. Run just before a reading is due, it
+        brings that code and data back into the caches."""
         if self._last_payload is None:
             return
         behaviour = self.ctl.behaviour
