@@ -129,6 +129,26 @@ class _Learnt:
         self.inputs = ActionInputs(self.scaled_actions, self.config.state_dim)
         self.ranges = self.config.ranges()
 
+    def sample(
+        self,
+        stamp: float,
+        action: float,
+        reward: float,
+        next_state: tuple[float, ...],
+        terminal: bool,
+    ) -> LearningSample:
+        """The transition from the current state, numbered `seq` (the caller counts it)."""
+        assert self.state is not None
+        return LearningSample(
+            seq=self.seq,
+            stamp=stamp,
+            state=list(self.state),
+            action=action,
+            reward=reward,
+            next_state=list(next_state),
+            terminal=terminal,
+        )
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -291,14 +311,9 @@ class Controller:
                 slot.rewards.append(now.reward)
                 if now.learn:
                     executed = slot.executed if now.executed is None else now.executed
-                    samples[dof] = LearningSample(
-                        seq=slot.seq,
-                        stamp=reading.stamp,
-                        state=list(slot.state),
-                        action=executed,
-                        reward=now.reward,
-                        next_state=list(now.state if now.end_state is None else now.end_state),
-                        terminal=now.terminal,
+                    end = now.state if now.end_state is None else now.end_state
+                    samples[dof] = slot.sample(
+                        reading.stamp, executed, now.reward, end, now.terminal
                     )
                     slot.seq += 1
             slot.state = now.state
@@ -317,22 +332,12 @@ class Controller:
             reward = 0.0 if slot.reward is None else slot.reward
             slot.ranges.out_of_range(slot.state, None, reward, ())
             action = float(slot.actions[0]) if slot.executed is None else slot.executed
-            state = list(slot.state)
-            LearningSample(
-                seq=slot.seq,
-                stamp=0.0,
-                state=state,
-                action=action,
-                reward=reward,
-                next_state=state,
-                terminal=False,
-            )
+            slot.sample(0.0, action, reward, slot.state, False)
             if slot.layers is not None:
                 q = slot.inputs.q_values(slot.layers, slot.config.scale_one_state(slot.state))
                 start = run_start_probability(slot.epsilon, slot.hold)
                 epsilon_greedy_one(q, start, self._rehearsal_rng)
-        safe = {d: s.safe_action for d, s in self.behaviour.dofs.items()}
-        self.behaviour.command(safe, self.command_seq, 0.0, self.cfg.sample_time)
+        self._clamped_command(self._safe_setpoints(), 0.0)
 
     def act(self, lateness: float) -> Decision:
         """Phase 4 on the last sensed reading: propose, arbitrate, command, report."""
@@ -361,7 +366,7 @@ class Controller:
             slot.state = slot.proposed = slot.executed = None
         tick = self.tick
         return Decision(
-            self._command({d: s.safe_action for d, s in self.behaviour.dofs.items()}, stamp),
+            self._command(self._safe_setpoints(), stamp),
             lambda: {
                 dof: self._telemetry(slot, tick, lateness, "stale_sensor", reason, stamp)
                 for dof, slot in self.learnt.items()
@@ -418,15 +423,26 @@ class Controller:
 
     # -- messages ------------------------------------------------------------------------
 
+    def _safe_setpoints(self) -> dict[str, float]:
+        return {d: s.safe_action for d, s in self.behaviour.dofs.items()}
+
     def _command(self, setpoints: dict[str, float], stamp: float) -> WireMessage:
-        """The command, every set-point clamped to its DOF's action range."""
+        """The command `_clamped_command` builds, counted as sent."""
+        cmd = self._clamped_command(setpoints, stamp)
+        self.command_seq += 1
+        self.tick += 1
+        return cmd
+
+    def _clamped_command(self, setpoints: dict[str, float], stamp: float) -> WireMessage:
+        """The next command, every set-point clamped to its DOF's action range (a non-finite
+        one, a behaviour's bug, counted and replaced by the safe action)."""
         specs = self.behaviour.dofs
         if not all(math.isfinite(v) for v in setpoints.values()):  # a behaviour's bug
             self.rejections["command:non_finite"] += 1
             setpoints = {
                 d: v if math.isfinite(v) else specs[d].safe_action for d, v in setpoints.items()
             }
-        cmd = self.behaviour.command(
+        return self.behaviour.command(
             {
                 str(d): min(max(v, specs[d].action_low), specs[d].action_high)
                 for d, v in setpoints.items()
@@ -435,9 +451,6 @@ class Controller:
             stamp,
             self.cfg.daemon.command_ttl * self.cfg.sample_time,
         )
-        self.command_seq += 1
-        self.tick += 1
-        return cmd
 
     def _telemetry(
         self,
