@@ -6,7 +6,8 @@ s' are shared by the target's actions. Numba compiles the one source with LLVM f
 CPU (x86-64, aarch64: no C compiler on the host, no architecture's intrinsics) and caches the
 machine code on disk (`NUMBA_CACHE_DIR` for a service). Its arithmetic is IEEE's, with
 multiply-adds fused where the CPU has them; a CPU without FMA rounds those in two steps, and
-its single trials follow the last bits (their statistics do not).
+its single trials follow the last bits (their statistics do not). An emulated aarch64 gives
+this host's bits (`bench/aarch64.sh`).
 
 It replaced a C kernel (`batch_step.c`, built with gcc at first use) that it matches bit for
 bit on this project's runs, the weights after 25 trials × 4,000 iterations included, in
