@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The mountain-car learner on aarch64, emulated: are its trials the same, bit for bit, as here?
+# The mountain-car learner on aarch64, emulated: does it compute the same bits as here?
 #
 #   bench/aarch64.sh [DIR]      # DIR (default /tmp/sonqld-aarch64) holds the tree and the wheels
 #
@@ -7,7 +7,8 @@
 # versions this checkout's .venv has (numba, llvmlite, numpy, pydantic, gymnasium, msgpack) and
 # torch 2.9.1, PyPI's aarch64 CPU build (torch only holds the tensors here: the arithmetic is
 # numba's); then runs bench/mountain_car_digest.py natively and under qemu-aarch64 and compares.
-# Needs root for apt (qemu-user, mmdebstrap) and the package registries; about 10 minutes.
+# Needs root for apt (qemu-user, mmdebstrap) and the package registries; about 20 minutes,
+# most of it the emulated learning and evaluation (numba compiling: ≈ 4 minutes, the first time).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dir=${1:-/tmp/sonqld-aarch64}
