@@ -69,7 +69,7 @@ def kernels(steps: int, seed: int) -> dict[str, Any]:
 
 def trials(iterations: int, seed: int) -> dict[str, Any]:
     run = train_sonql(
-        MOUNTAIN_CAR, N_NETS, iterations, seed, eval_every=iterations // 3, fresh_episodes=10_000
+        MOUNTAIN_CAR, N_NETS, iterations, seed, max(1, iterations // 3), fresh_episodes=10_000
     )
     return {
         "weights_sha1": sha1([a for layer in run.layers for a in layer]),
