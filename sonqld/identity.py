@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -60,23 +60,28 @@ class Follower:
         """The source listened to (None: the next one admitted is taken)."""
         self.switches = 0
         """Times a new source was taken after the first."""
-        self._tokens: Counter[str] = Counter()
-        """Live tokens per source (a process may hold several: a stream's samples and spec)."""
+        self._tokens: dict[str, set[str]] = {}
+        """Live tokens' keys per source (a process may hold several: a stream's samples and
+        spec). A set, not a count: a token there when `watch` starts can come twice (its
+        query's reply and its subscriber's put), and a count would then outlive the token."""
         self._had_token = False
         self._heard = -float("inf")
         self._lock = threading.Lock()
 
-    def up(self, source: str) -> None:
+    def up(self, source: str, token: str) -> None:
+        """`source` holds the token `token` (its key); a repeat of one token changes nothing."""
         with self._lock:
-            self._tokens[source] += 1
+            self._tokens.setdefault(source, set()).add(token)
             if source == self.followed:
                 self._had_token = True
 
-    def gone(self, source: str) -> None:
+    def gone(self, source: str, token: str) -> None:
+        """`token` of `source` is gone; the source lives while another of its tokens does."""
         with self._lock:
-            self._tokens[source] -= 1
-            if self._tokens[source] <= 0:
-                del self._tokens[source]
+            tokens = self._tokens.get(source, set())
+            tokens.discard(token)
+            if not tokens:
+                self._tokens.pop(source, None)
 
     def has_token(self, source: str) -> bool:
         """Whether `source` holds a live token (an identity, followed or not)."""
@@ -172,15 +177,15 @@ class Gate:
                 return
         retry()
 
-    def up(self, source: str) -> None:
-        self.follower.up(source)
+    def up(self, source: str, token: str) -> None:
+        self.follower.up(source, token)
         with self._lock:
             held = self._held.pop(source, deque())
         for _, retry, _ in held:
             retry()
 
-    def gone(self, source: str) -> None:
-        self.follower.gone(source)
+    def gone(self, source: str, token: str) -> None:
+        self.follower.gone(source, token)
 
     def expire(self, now: float) -> None:
         """Refuse what has waited more than HOLD_S for its token (a peer's periodic call)."""
@@ -196,17 +201,23 @@ class Gate:
                 del self._held[source]
 
 
-def watch(session: zenoh.Session, key: str, on_token: Callable[[str, str, bool], None]) -> Any:
+TokenCallback = Callable[[str, str, str, bool], None]
+"""`on_token(publisher's key, source, token's key, alive)`: what `watch` calls."""
+
+
+def watch(session: zenoh.Session, key: str, on_token: TokenCallback) -> Any:
     """Follow the advanced publishers of `key` (a key expression, wildcards allowed):
-    `on_token(publisher's key, source, alive)` for each one there now (asked before this
-    returns, so that data subscribers declared after it know them) and each that appears or
-    goes. Returns the subscriber."""
+    `on_token` for each one there now (asked before this returns, so that data subscribers
+    declared after it know them) and each that appears or goes. A token there now may come
+    twice (the query's reply and the subscriber's put race): `Follower` counts it once.
+    Returns the subscriber."""
 
     def callback(sample: zenoh.Sample) -> None:
         token = str(sample.key_expr)
         source = token_source(token)
         if source is not None:
-            on_token(token.partition(ADV_PUB)[0], source, sample.kind == zenoh.SampleKind.PUT)
+            alive = sample.kind == zenoh.SampleKind.PUT
+            on_token(token.partition(ADV_PUB)[0], source, token, alive)
 
     tokens = f"{key}{ADV_PUB}**"
     subscriber = session.liveliness().declare_subscriber(tokens, callback)
@@ -216,10 +227,10 @@ def watch(session: zenoh.Session, key: str, on_token: Callable[[str, str, bool],
     return subscriber
 
 
-def feed(follower: Follower | Gate) -> Callable[[str, str, bool], None]:
+def feed(follower: Follower | Gate) -> TokenCallback:
     """`watch`'s callback for the follower (or gate) of one key."""
 
-    def on_token(key: str, source: str, alive: bool) -> None:
-        (follower.up if alive else follower.gone)(source)
+    def on_token(key: str, source: str, token: str, alive: bool) -> None:
+        (follower.up if alive else follower.gone)(source, token)
 
     return on_token

@@ -162,10 +162,10 @@ class Learner:
             gate = self.daemons.setdefault(stream, Gate(Follower(need_token=True)))
         return gate
 
-    def on_token(self, key: str, source: str, alive: bool) -> None:
+    def on_token(self, key: str, source: str, token: str, alive: bool) -> None:
         """Zenoh's thread: a daemon's samples or spec publisher appeared or went."""
         gate = self.daemon(key)
-        (gate.up if alive else gate.gone)(source)
+        (gate.up if alive else gate.gone)(source, token)
 
     def _refuser(self, key: str) -> Callable[[], None]:
         return lambda: self.rejections.add(f"{key}:foreign_source")

@@ -151,23 +151,43 @@ def test_a_sweep_that_goes_out_of_bounds_is_undone_and_its_samples_dropped() -> 
     check_weights(ln.weights(), ln.sonql.config)  # publishable: finite, within the bounds
 
 
+def token(source: str, publisher: str = "samples") -> str:
+    """The key of the liveliness token of `source`'s advanced publisher on `publisher`."""
+    return f"sonql/r/b/d/{publisher}/@adv/pub/{source}/1/_"
+
+
 def test_a_follower_keeps_its_source_until_its_tokens_are_gone() -> None:
     f = Follower(need_token=True)
     assert f.admit("daemon-a", 0.0) == (False, False)  # no token yet: history brings it back
-    f.up("daemon-a")
-    f.up("daemon-a")  # its samples' and its spec's publishers
+    f.up("daemon-a", token("daemon-a"))
+    f.up("daemon-a", token("daemon-a", "spec"))  # its samples' and its spec's publishers
     assert f.admit("daemon-a", 0.1) == (True, True)
     assert f.admit("daemon-a", 0.2) == (True, False)
-    f.up("forger")
+    f.up("forger", token("forger"))
     assert f.admit("forger", 0.3) == (False, False)  # the followed one is alive
     assert f.admit("", 0.4) == (False, False)  # a plain put: no identity
-    f.gone("daemon-a")
+    f.gone("daemon-a", token("daemon-a"))
     assert f.admit("forger", 0.5) == (False, False)  # one of daemon-a's tokens is still up
-    f.gone("daemon-a")
+    f.gone("daemon-a", token("daemon-a", "spec"))
     assert f.admit("", 5.0) == (False, False)  # never a token-less one for samples
     assert f.admit("daemon-b", 5.1) == (False, False)  # its token has not come yet
-    f.up("daemon-b")
+    f.up("daemon-b", token("daemon-b"))
     assert f.admit("daemon-b", 5.2) == (True, True) and f.switches == 1
+
+
+def test_a_token_heard_twice_goes_with_its_one_end() -> None:
+    """`watch`'s query and its subscriber can both bring a token that is there when it
+    starts (1 session in 50 on loopback): its one end must still let another be followed."""
+    f = Follower(need_token=True)
+    for _ in range(2):
+        f.up("learner-a", token("learner-a", "weights"))
+    f.up("learner-b", token("learner-b", "weights"))
+    assert f.admit("learner-a", 0.0) == (True, True)
+    f.gone("learner-a", token("learner-a", "weights"))  # killed: one delete
+    assert not f.has_token("learner-a")
+    assert f.admit("learner-b", 0.1) == (True, True) and f.switches == 1
+    f.gone("learner-a", token("learner-a", "weights"))  # a repeat of the end: no harm
+    assert f.admit("learner-b", 0.2) == (True, False)
 
 
 def test_a_token_less_source_is_heard_only_while_nobody_with_a_token_is_up() -> None:
@@ -175,11 +195,11 @@ def test_a_token_less_source_is_heard_only_while_nobody_with_a_token_is_up() -> 
     assert f.admit("", 0.0) == (True, True)  # a tool's plain puts
     assert f.admit("other", 0.5) == (False, False)  # no token, and the tool is talking
     assert f.admit("other", 1.6) == (True, True)  # the tool went quiet for 1.1 s
-    f.up("plant")
+    f.up("plant", token("plant", "sensors"))
     assert f.admit("plant", 1.7) == (True, True)  # a publisher with a token takes over
     assert f.admit("other", 9.0) == (False, False)  # while it lives, no one else
     g = Follower(need_token=False, silence=1.0)
-    g.up("plant")
+    g.up("plant", token("plant", "sensors"))
     assert g.admit("", 0.0) == (False, False)  # a plant with a token is up: wait for it
 
 
@@ -236,19 +256,19 @@ def test_a_gate_holds_what_outran_its_publishers_token_and_refuses_the_rest() ->
     offer("daemon", "spec", 0.0)  # before its token: held, not lost
     offer("daemon", "sample 0", 0.1)
     assert got == [] and refused == []
-    gate.up("daemon")
+    gate.up("daemon", token("daemon"))
     assert got == [("spec", True), ("sample 0", False)]  # in order, once the token came
     offer("daemon", "sample 1", 0.2)
     offer("forger", "forged", 0.3)  # the followed daemon lives: its verdict waits...
     offer("standby", "standby's", 0.3)  # ...as a standby peer's, whose token is on its way
     assert got[-1] == ("sample 1", False) and refused == []
-    gate.up("standby")  # judged as the peer it is: not followed, its own refusal
+    gate.up("standby", token("standby"))  # judged as the peer it is: its own refusal
     assert refused == ["standby's"]
     gate.expire(0.3 + HOLD_S + 0.1)  # no token came for the forger
     assert refused == ["standby's", "forged"]
     offer("standby", "standby's again", 6.0)  # with its token: refused at once
     assert refused[-1] == "standby's again"
-    gate.gone("daemon")
+    gate.gone("daemon", token("daemon"))
     offer("nobody", "unclaimed", 7.0)  # held for a token that never comes...
     offer("nobody", "later", 7.0 + HOLD_S + 0.1)  # ...and refused when it is too old
     assert refused[-1] == "unclaimed" and got[-1] == ("sample 1", False)

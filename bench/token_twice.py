@@ -1,0 +1,90 @@
+"""How often `sonqld.identity.watch` hears one liveliness token twice, and whether its end
+still reaches the `Follower` when it does.
+
+`watch` declares a liveliness subscriber, then asks for the tokens there are. A token that
+is there when it starts can come both as the query's reply and as the subscriber's put (the
+session is still learning the bus's declarations). Counted per source, such a token outlived
+its one delete: a killed learner looked alive forever and no standby was followed.
+
+    .venv/bin/python bench/token_twice.py [--sessions 200]
+
+Each round, on loopback: a peer declares a token (an advanced publisher's key), a fresh
+session watches it, then the peer closes. Prints the rounds the token came twice and the
+rounds it still counted as alive 0.5 s after its end, by the `Follower` and by a per-source
+count (the bookkeeping before 2026-12-25).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import time
+from collections import Counter
+
+import zenoh
+
+from sonqld.identity import Follower, TokenCallback, feed, watch
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def peer(listen: str | None = None, connect: str | None = None) -> zenoh.Session:
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    if listen is not None:
+        config.insert_json5("listen/endpoints", json.dumps([listen]))
+    if connect is not None:
+        config.insert_json5("connect/endpoints", json.dumps([connect]))
+    return zenoh.open(config)
+
+
+def counting(follower: Follower, count: Counter[str]) -> TokenCallback:
+    """`watch`'s callback that feeds `follower` and counts each source's puts less deletes."""
+    to_follower = feed(follower)
+
+    def on_token(key: str, source: str, token: str, alive: bool) -> None:
+        count[source] += 1 if alive else -1
+        to_follower(key, source, token, alive)
+
+    return on_token
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sessions", type=int, default=200)
+    args = parser.parse_args()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    hub = peer(listen=endpoint)
+    twice = alive_follower = alive_count = 0
+    for _ in range(args.sessions):
+        publisher = peer(connect=endpoint)
+        source = str(publisher.zid())
+        publisher.liveliness().declare_token(f"bench/w/@adv/pub/{source}/1/_")
+        time.sleep(0.1)
+        watcher = peer(connect=endpoint)
+        follower = Follower(need_token=True)
+        count: Counter[str] = Counter()
+        subscriber = watch(watcher, "bench/w", counting(follower, count))
+        time.sleep(0.1)
+        twice += count[source] > 1
+        publisher.close()
+        time.sleep(0.5)
+        alive_follower += follower.has_token(source)
+        alive_count += count[source] > 0
+        subscriber.undeclare()
+        watcher.close()
+    hub.close()
+    print(
+        f"{args.sessions} sessions: the token came twice in {twice}; alive 0.5 s after its "
+        f"end: by the Follower {alive_follower}, by a per-source count {alive_count}"
+    )
+
+
+if __name__ == "__main__":
+    main()
