@@ -249,6 +249,31 @@ def test_averaged_weights_trail_the_online_ones() -> None:
     assert not np.array_equal(wa, w0)
 
 
+@pytest.mark.parametrize(
+    ("update", "compiled"),
+    [("batch", True), ("batch", False), ("sequential", False)],
+    ids=["batch-numba", "batch-torch", "sequential"],
+)
+def test_weight_decay_shrinks_the_hidden_layers_after_the_step(update: str, compiled: bool) -> None:
+    """One iteration with λ is the plain iteration, then each hidden weight and bias times
+    1 − λ; the output layer is the plain one's."""
+    plain, decayed = (
+        filled(config(update=update, weight_decay=d), compiled=compiled) for d in (0.0, 1e-3)
+    )
+    plain.learn()
+    decayed.learn()
+    factor = np.float32(1.0 - 1e-3)
+    *hidden_p, out_p = plain.online_layers()
+    *hidden_d, out_d = decayed.online_layers()
+    for (wp, bp), (wd, bd) in zip(hidden_p, hidden_d, strict=True):
+        np.testing.assert_array_equal(wd, wp * factor)
+        np.testing.assert_array_equal(bd, bp * factor)
+    for p_arr, d_arr in zip(out_p, out_d, strict=True):
+        np.testing.assert_array_equal(d_arr, p_arr)
+    with pytest.raises(ValueError, match=r"less than or equal to 0\.01"):
+        config(weight_decay=0.5)  # every weight gone in a few iterations
+
+
 def test_epsilon_greedy_explores_at_rate_epsilon() -> None:
     rng = np.random.default_rng(0)
     q = np.tile(np.array([0.0, 1.0, 0.5]), (20000, 1))

@@ -162,6 +162,17 @@ class LearningSettings(BaseModel):
         "None: the paper's squared error",
     )
 
+    weight_decay: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1e-2,
+        description="λ: after each learning iteration the hidden layers' weights and biases "
+        "shrink by this share (decoupled weight decay: Loshchilov & Hutter 2019), so that "
+        "what the samples do not hold drifts back towards zero instead of growing a few units "
+        "into steps that move the greedy policy late in learning. The output layer stays "
+        "inside `output_bound` instead. 0: none (the paper's)",
+    )
+
     @model_validator(mode="after")
     def _settings_are_consistent(self) -> Self:
         if self.action_gap > 0.0 and self.update != "sequential":

@@ -152,6 +152,7 @@ class SONQL:
         self.updates += sizes
         self.iterations += 1
         self._bound_output()
+        self._decay_hidden()
         self._update_average()
         return mean_squared
 
@@ -353,6 +354,20 @@ class SONQL:
         beyond = reach_np > bound
         if beyond.any():
             out_np[beyond] *= (bound / reach_np[beyond])[:, None, None]
+
+    def _decay_hidden(self) -> None:
+        """Shrink the hidden layers by `weight_decay` (each weight times 1 − λ)."""
+        decay = self.config.weight_decay
+        if decay == 0.0:
+            return
+        factor = np.float32(1.0 - decay)
+        if self.device.type != "cpu":
+            with torch.no_grad():
+                for w in self.weights[:-1]:
+                    w.mul_(float(factor))
+            return
+        for w_np in self._numpy_views()[0][:-1]:
+            w_np *= factor
 
     def _update_average(self) -> None:
         beta = self.config.averaging
