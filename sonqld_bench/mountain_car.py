@@ -57,6 +57,7 @@ MOUNTAIN_CAR = SONQLConfig(
     learning_rate=6e-4,
     averaging=0.999,
     td_clip=0.3,
+    weight_decay=4e-5,
 )
 """The paper's SONQL network, ε and database for the mountain car (τ 0.075 gives ≈470 samples
 at 20k iterations), in batch mode with α 6e-4, the greedy policy on weights averaged over the
@@ -64,7 +65,9 @@ last ≈1000 iterations (it damps the late chatter of the greedy policy) and TD 
 ±0.3 in the gradient (the Huber loss: it stops the late collapses of about one trial in a
 hundred). γ 0.975, not the paper's 0.95: every γ gives the same optimal (minimum-time) policy,
 but with a longer horizon a step saved far from the goal is worth more, so the learnt Q orders
-the actions there better. The network fits 0.5·Q, as large as 0.95's Q. See docs/results.md."""
+the actions there better. The network fits 0.5·Q, as large as 0.95's Q. The hidden layers
+shrink by 4e-5 an iteration (`weight_decay`): without it a trial in a hundred drifts late, its
+weights growing, to a policy above 55 steps. See docs/results.md."""
 
 DATABASE_DENSITIES = {"d470": 0.075, "d280": 0.096, "d150": 0.132, "d85": 0.169, "d1": 10.0}
 """τ for each database size of the paper's ablation (d1: every sample evicts all others),
