@@ -65,7 +65,7 @@ def main() -> None:
     for _ in range(args.sessions):
         publisher = peer(connect=endpoint)
         source = str(publisher.zid())
-        publisher.liveliness().declare_token(f"bench/w/@adv/pub/{source}/1/_")
+        token = publisher.liveliness().declare_token(f"bench/w/@adv/pub/{source}/1/_")
         time.sleep(0.1)
         watcher = peer(connect=endpoint)
         follower = Follower(need_token=True)
@@ -73,6 +73,7 @@ def main() -> None:
         subscriber = watch(watcher, "bench/w", counting(follower, count))
         time.sleep(0.1)
         twice += count[source] > 1
+        token.undeclare()  # the end a killed peer's session gives, as one delete
         publisher.close()
         time.sleep(0.5)
         alive_follower += follower.has_token(source)

@@ -119,14 +119,16 @@ def _scheduling(rt: RealtimeConfig) -> tuple[bool, str]:
 
 
 def stream_spec(cfg: AppConfig, behaviour: Behaviour, dof: str) -> StreamSpec:
-    """What the stream of `dof` learns, for the learners (`schemas.StreamSpec`)."""
+    """What the stream of `dof` learns, for the learners (`schemas.StreamSpec`). Settings at
+    their defaults are left out: a learner refuses a setting it does not know (it could not
+    honour it), so one older than a new setting still takes every spec that leaves it alone."""
     spec = behaviour.dofs[dof]
     return StreamSpec(
         kind=cfg.kind or cfg.behavior,
         sample_time=cfg.sample_time,
         state_names=list(spec.state_names),
         action_unit=spec.action_unit,
-        sonql=cfg.sonql(behaviour, dof).model_dump(mode="json"),
+        sonql=cfg.sonql(behaviour, dof).model_dump(mode="json", exclude_defaults=True),
     )
 
 

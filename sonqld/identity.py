@@ -208,22 +208,43 @@ TokenCallback = Callable[[str, str, str, bool], None]
 def watch(session: zenoh.Session, key: str, on_token: TokenCallback) -> Any:
     """Follow the advanced publishers of `key` (a key expression, wildcards allowed):
     `on_token` for each one there now (asked before this returns, so that data subscribers
-    declared after it know them) and each that appears or goes. A token there now may come
-    twice (the query's reply and the subscriber's put race): `Follower` counts it once.
-    Returns the subscriber."""
+    declared after it know them) and each that appears or goes. Returns the subscriber.
 
-    def callback(sample: zenoh.Sample) -> None:
+    The query's replies and the subscriber's samples race: a token there now may come twice
+    (`Follower` counts it once), and one that ends while the query runs may have its end
+    heard before its reply, which must then not bring it back.
+    """
+    ended: set[str] = set()
+    """Tokens whose end came while the query ran."""
+    querying = threading.Event()
+    querying.set()
+    lock = threading.Lock()
+
+    def handle(sample: zenoh.Sample) -> None:
         token = str(sample.key_expr)
         source = token_source(token)
         if source is not None:
             alive = sample.kind == zenoh.SampleKind.PUT
             on_token(token.partition(ADV_PUB)[0], source, token, alive)
 
+    def callback(sample: zenoh.Sample) -> None:
+        if not querying.is_set():
+            handle(sample)
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                ended.add(str(sample.key_expr))
+            handle(sample)
+
     tokens = f"{key}{ADV_PUB}**"
     subscriber = session.liveliness().declare_subscriber(tokens, callback)
     for reply in session.liveliness().get(tokens, timeout=TOKENS_TIMEOUT_S):
         if reply.ok is not None:
-            callback(reply.ok)
+            with lock:
+                if str(reply.ok.key_expr) not in ended:
+                    handle(reply.ok)
+    with lock:
+        querying.clear()
     return subscriber
 
 

@@ -132,6 +132,24 @@ def test_the_daemons_mountain_car_learns_with_the_benchmarks_settings() -> None:
     assert cfg.sonql(cfg.behaviour(), "force") == bench.MOUNTAIN_CAR
 
 
+@pytest.mark.parametrize(
+    ("config", "dof"), [("mountain-car.toml", "force"), ("uris-yaw.toml", "yaw")]
+)
+def test_a_spec_names_only_the_settings_off_their_defaults(config: str, dof: str) -> None:
+    """A learner refuses a setting it does not know: an older one must still take the spec of
+    a daemon that leaves a newer setting at its default. The learner's config from the spec is
+    the daemon's all the same."""
+    from sonqld.daemon import stream_spec
+
+    cfg = load(CONFIG_DIR / config)
+    behaviour = cfg.behaviour()
+    sonql = stream_spec(cfg, behaviour, dof).sonql
+    assert SONQLConfig.model_validate(sonql) == cfg.sonql(behaviour, dof)
+    assert {"state_low", "state_high", "action_low", "action_high", "n_actions"} <= set(sonql)
+    decay = cfg.sonql(behaviour, dof).weight_decay
+    assert ("weight_decay" in sonql) == (decay != 0.0)  # the car decays; URIS does not
+
+
 def test_more_actions_than_the_car_has_forces_is_an_error() -> None:
     cfg = bench.MOUNTAIN_CAR.model_copy(update={"n_actions": 5})
     layers = init_layers(cfg.layer_sizes, np.random.default_rng(0), n_nets=1)

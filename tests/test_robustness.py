@@ -7,15 +7,18 @@ numbers never escaping a sweep, and one followed identity per stream (`sonqld.id
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 from learning_defaults import dof_config, sonql_config
 
 from schemas import DofMeasurement, LearningSample, Observation, Pose2D, SensorReading, Weights
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
 from sonqld.control import Controller, WeightsRejected, check_weights
-from sonqld.identity import Follower, token_source
+from sonqld.identity import Follower, feed, token_source, watch
 from sonqld.learning import StreamLearner
 
 STILL = DofMeasurement(position=0.0, velocity=0.0)
@@ -177,7 +180,7 @@ def test_a_follower_keeps_its_source_until_its_tokens_are_gone() -> None:
 
 def test_a_token_heard_twice_goes_with_its_one_end() -> None:
     """`watch`'s query and its subscriber can both bring a token that is there when it
-    starts (1 session in 50 on loopback): its one end must still let another be followed."""
+    starts (7 sessions in 400 on loopback: bench/token_twice.py): its one end must still let another be followed."""
     f = Follower(need_token=True)
     for _ in range(2):
         f.up("learner-a", token("learner-a", "weights"))
@@ -188,6 +191,52 @@ def test_a_token_heard_twice_goes_with_its_one_end() -> None:
     assert f.admit("learner-b", 0.1) == (True, True) and f.switches == 1
     f.gone("learner-a", token("learner-a", "weights"))  # a repeat of the end: no harm
     assert f.admit("learner-b", 0.2) == (True, False)
+
+
+class RacingLiveliness:
+    """A session's liveliness API whose query races its subscriber as Zenoh's may: before
+    each reply is read, the subscriber hears `during_query` (puts and deletes)."""
+
+    def __init__(self, replies: list[str], during_query: list[tuple[str, bool]]) -> None:
+        self.replies, self.during_query = replies, during_query
+        self.callback: Any = None
+
+    def liveliness(self) -> RacingLiveliness:
+        return self
+
+    def declare_subscriber(self, key: str, callback: Any) -> str:
+        self.callback = callback
+        return "subscriber"
+
+    def get(self, key: str, timeout: float) -> Any:
+        for token, alive in self.during_query:
+            self.callback(sample(token, alive))
+        for token in self.replies:
+            yield SimpleNamespace(ok=sample(token, True))
+
+
+def sample(token: str, alive: bool) -> Any:
+    kind = zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE
+    return SimpleNamespace(key_expr=token, kind=kind)
+
+
+def test_watch_hears_a_token_that_ended_during_its_query_as_gone() -> None:
+    """The subscriber heard learner-a's token come and go before the query's reply for it
+    was read, and learner-b's put twice (reply and put): a is gone, b alive until its end."""
+    a, b = token("learner-a", "weights"), token("learner-b", "weights")
+    session = RacingLiveliness(replies=[a, b], during_query=[(a, True), (b, True), (a, False)])
+    f = Follower(need_token=True)
+    calls: list[tuple[str, str, str, bool]] = []
+
+    def on_token(key: str, source: str, tok: str, alive: bool) -> None:
+        calls.append((key, source, tok, alive))
+        feed(f)(key, source, tok, alive)
+
+    assert watch(session, "sonql/r/b/d/weights", on_token) == "subscriber"
+    assert calls[0] == ("sonql/r/b/d/weights", "learner-a", a, True)
+    assert not f.has_token("learner-a") and f.has_token("learner-b")
+    session.callback(sample(b, False))  # after the query: as it comes
+    assert not f.has_token("learner-b")
 
 
 def test_a_token_less_source_is_heard_only_while_nobody_with_a_token_is_up() -> None:

@@ -169,9 +169,9 @@ class LearningSettings(BaseModel):
         description="λ: after each learning iteration the hidden layers' weights and biases "
         "shrink by this share (decoupled weight decay: Loshchilov & Hutter 2019), so that "
         "what the samples do not hold drifts back towards zero instead of growing a few units "
-        "into steps that move the greedy policy late in learning. Beside the step α it is an "
-        "L2 penalty of λ/(2α) on the summed TD error's loss, whatever the sweep rate (a "
-        "free-running learner's or the benchmark's one sweep a sample). The output layer stays "
+        "into steps that move the greedy policy late in learning. Beside the step α it is, to "
+        "first order, an L2 penalty of λ/(2α) on the hidden layers, whatever the sweep rate "
+        "(a free-running learner's or the benchmark's one sweep a sample). The output layer stays "
         "inside `output_bound` instead. 0: none (the paper's)",
     )
 
