@@ -252,7 +252,7 @@ def test_averaged_weights_trail_the_online_ones() -> None:
 @pytest.mark.parametrize(
     ("update", "compiled"),
     [("batch", True), ("batch", False), ("sequential", False)],
-    ids=["batch-numba", "batch-torch", "sequential"],
+    ids=["batch-numba-step", "batch-torch-step", "sequential"],
 )
 def test_weight_decay_shrinks_the_hidden_layers_after_the_step(update: str, compiled: bool) -> None:
     """One iteration with λ is the plain iteration, then each hidden weight and bias times
