@@ -180,7 +180,8 @@ def test_a_follower_keeps_its_source_until_its_tokens_are_gone() -> None:
 
 def test_a_token_heard_twice_goes_with_its_one_end() -> None:
     """`watch`'s query and its subscriber can both bring a token that is there when it
-    starts (7 sessions in 400 on loopback: bench/token_twice.py): its one end must still let another be followed."""
+    starts (7 sessions in 400 on loopback: bench/token_twice.py): its one end must still let
+    another be followed."""
     f = Follower(need_token=True)
     for _ in range(2):
         f.up("learner-a", token("learner-a", "weights"))
