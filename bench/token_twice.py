@@ -17,31 +17,21 @@ count (the bookkeeping before 2026-12-25).
 from __future__ import annotations
 
 import argparse
-import json
-import socket
 import time
 from collections import Counter
 
 import zenoh
 
+from sonqld.bus import zenoh_config
+from sonqld.demo import free_port
 from sonqld.identity import Follower, TokenCallback, feed, watch
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def peer(listen: str | None = None, connect: str | None = None) -> zenoh.Session:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("scouting/multicast/enabled", "false")
-    if listen is not None:
-        config.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect is not None:
-        config.insert_json5("connect/endpoints", json.dumps([connect]))
-    return zenoh.open(config)
+def peer(endpoint: str, listen: bool = False) -> zenoh.Session:
+    """A loopback peer that listens on `endpoint`, or connects to it."""
+    return zenoh.open(
+        zenoh_config(listen=[endpoint]) if listen else zenoh_config(connect=[endpoint])
+    )
 
 
 def counting(follower: Follower, count: Counter[str]) -> TokenCallback:
@@ -60,14 +50,14 @@ def main() -> None:
     parser.add_argument("--sessions", type=int, default=200)
     args = parser.parse_args()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    hub = peer(listen=endpoint)
+    hub = peer(endpoint, listen=True)
     twice = alive_follower = alive_count = 0
     for _ in range(args.sessions):
-        publisher = peer(connect=endpoint)
+        publisher = peer(endpoint)
         source = str(publisher.zid())
         token = publisher.liveliness().declare_token(f"bench/w/@adv/pub/{source}/1/_")
         time.sleep(0.1)
-        watcher = peer(connect=endpoint)
+        watcher = peer(endpoint)
         follower = Follower(need_token=True)
         count: Counter[str] = Counter()
         subscriber = watch(watcher, "bench/w", counting(follower, count))

@@ -216,9 +216,8 @@ def watch(session: zenoh.Session, key: str, on_token: TokenCallback) -> Any:
     """
     ended: set[str] = set()
     """Tokens whose end came while the query ran."""
-    querying = threading.Event()
-    querying.set()
-    lock = threading.Lock()
+    querying = True
+    lock = threading.Lock()  # tokens come and go seldom: no hot path here
 
     def handle(sample: zenoh.Sample) -> None:
         token = str(sample.key_expr)
@@ -228,11 +227,8 @@ def watch(session: zenoh.Session, key: str, on_token: TokenCallback) -> Any:
             on_token(token.partition(ADV_PUB)[0], source, token, alive)
 
     def callback(sample: zenoh.Sample) -> None:
-        if not querying.is_set():
-            handle(sample)
-            return
         with lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
+            if querying and sample.kind == zenoh.SampleKind.DELETE:
                 ended.add(str(sample.key_expr))
             handle(sample)
 
@@ -244,7 +240,7 @@ def watch(session: zenoh.Session, key: str, on_token: TokenCallback) -> Any:
                 if str(reply.ok.key_expr) not in ended:
                     handle(reply.ok)
     with lock:
-        querying.clear()
+        querying = False
     return subscriber
 
 
