@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import subprocess
 import sys
@@ -20,15 +19,11 @@ import time
 import tomllib
 from pathlib import Path
 
+from sonqld.demo import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 MARGIN = 0.5
 """Mean reward per step by which the greedy policy must beat random actions ("clearly")."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def one_seed(seed: int, work: Path) -> dict[str, float]:

@@ -18,7 +18,6 @@ Two parts, each a SHA-1 of the results' bytes with the figures themselves:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import platform
 from pathlib import Path
@@ -31,14 +30,11 @@ import torch
 from plant_sim import mountain_car as mc
 from sonqld.core.sonql import SONQL
 from sonqld.core.torch_network import unaugment
+from sonqld_bench.digest import sha1
 from sonqld_bench.evaluation import car_steps, fixed_starts, greedy_lengths
 from sonqld_bench.mountain_car import MOUNTAIN_CAR, train_sonql
 
 N_NETS = 25
-
-
-def sha1(arrays: list[np.ndarray]) -> str:
-    return hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
 
 
 def kernels(steps: int, seed: int) -> dict[str, Any]:

@@ -11,16 +11,15 @@ compare the files: a refactor that changes nothing changes none of them.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from plant_sim.uris.node import UrisPlant
 from sonqld import episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, load
+from sonqld_bench.digest import sha1
 
 
 def main() -> None:
@@ -39,17 +38,13 @@ def main() -> None:
             cfg = AppConfig.model_validate(data)
             run = episode.learn(cfg, UrisPlant(), seed, args.ticks, 3)
             greedy = episode.evaluate(cfg, UrisPlant(), seed, 400, run.layers)
-            digest = hashlib.sha1()
-            for d in sorted(run.layers):
-                for w, b in run.layers[d]:
-                    digest.update(np.ascontiguousarray(w).tobytes())
-                    digest.update(np.ascontiguousarray(b).tobytes())
+            digest = sha1(a for d in sorted(run.layers) for layer in run.layers[d] for a in layer)
             out[f"{dof}/{seed}"] = {
                 "avg20": {str(d): v for d, v in run.avg20.items()},
-                "layers": digest.hexdigest(),
+                "layers": digest,
                 "greedy": {str(d): v for d, v in greedy.items()},
             }
-            print(dof, seed, digest.hexdigest(), flush=True)
+            print(dof, seed, digest, flush=True)
     args.out.write_text(json.dumps(out))
 
 

@@ -62,6 +62,7 @@ from sonqld.dashboard.bridge import DropBuffer, LatestBuffer, Outputs, analytics
 from sonqld.dashboard.config import DashboardConfig, uris_actions
 from sonqld.dashboard.recorder import blueprint
 from sonqld.dashboard.scene import fov_wedge, greedy_map, image_u, map_pixel, project_target
+from sonqld.demo import free_port
 
 ROBOT = "r1"
 BEHAVIOR = "follow"
@@ -71,12 +72,6 @@ CHROMIUM = Path("/usr/bin/chromium")
 DOCS_IMG = Path(__file__).resolve().parents[1] / "docs" / "img" / "dashboard.png"
 GAIN, DAMPING = 3.0, 0.3
 """The fake policy, in scaled units: action = clip(GAIN · (position + DAMPING · velocity))."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # ------------------------------------------------------------------------------ in-process

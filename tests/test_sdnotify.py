@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from sonqld.demo import free_port
 from sonqld.sdnotify import Notifier, notify, watchdog_interval
 
 
@@ -142,9 +143,7 @@ def test_subprocess_lifecycle(abstract_manager: tuple[socket.socket, str]) -> No
 def test_plant_sim_speaks_to_systemd(abstract_manager: tuple[socket.socket, str]) -> None:
     """The plant node as sonqld-plant.service runs it: READY, then WATCHDOG, STOPPING on TERM."""
     sock, name = abstract_manager
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     env = {**os.environ, "NOTIFY_SOCKET": name, "WATCHDOG_USEC": "200000"}
     env.pop("WATCHDOG_PID", None)
     plant = Path(sys.executable).with_name("plant-sim")

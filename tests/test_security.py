@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import re
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -21,6 +20,8 @@ from pathlib import Path
 import pytest
 import zenoh
 import zenoh.ext
+
+from sonqld.demo import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
@@ -36,12 +37,6 @@ pytestmark = [
     pytest.mark.timeout(120),
     pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command"),
 ]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +77,7 @@ def _network(
 ) -> Iterator[tuple[int, dict[str, zenoh.Session]]]:
     """The shipped production router (mTLS + access control) on a free loopback port, and
     one client per identity from the shipped client-mtls.json5."""
-    port = _free_port()
+    port = free_port()
     conf = _config("router-mtls", port, pki["ours"])
     if not access_control:
         conf.insert_json5("access_control/enabled", "false")
@@ -350,7 +345,7 @@ def test_ca_rotation_with_a_bundle(pki: dict[str, Path], tmp_path: Path) -> None
     (bundle / "ca.pem").write_text(
         (pki["ours"] / "ca.pem").read_text() + (pki["foreign"] / "ca.pem").read_text()
     )
-    port = _free_port()
+    port = free_port()
     router = zenoh.open(_config("router-mtls", port, pki["ours"], ca=bundle))
     try:
         for certs in (pki["ours"], pki["foreign"]):  # the old CA's learner, the new one's

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,15 +32,10 @@ from schemas import (
     encode,
     plant_key,
 )
+from sonqld.demo import free_port
 
 ROBOT = "testbot"
 WAIT_S = 10.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

@@ -9,7 +9,6 @@ it builds itself. Its findings come back as JSON lines and are compared with wha
 import json
 import math
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -46,6 +45,7 @@ from schemas import (
 )
 from schemas.examples import examples
 from schemas.export import JSON_DIR
+from sonqld.demo import free_port
 
 ROBOT = "uris1"
 STREAM = StreamId(ROBOT, "target_following", "yaw")
@@ -134,13 +134,6 @@ with zenoh.open(conf) as session:
 """
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 def _keyed_examples() -> dict[str, WireMessage]:
     keys = {
         SensorReading: plant_key(ROBOT, PlantTopic.SENSORS),
@@ -188,7 +181,7 @@ def _lines(stream: Any, out: "queue.Queue[dict[str, Any]]") -> None:
 def test_outside_tool_decodes_everything_with_zenoh_msgpack_and_json_schema(
     tmp_path: Path,
 ) -> None:
-    port = _free_port()
+    port = free_port()
     messages = _keyed_examples()
     admin = admin_key(STREAM, "epsilon")
     args = [str(port), str(JSON_DIR), str(len(messages)), admin]
