@@ -9,7 +9,7 @@ import numpy as np
 
 
 def sha1(arrays: Iterable[np.ndarray]) -> str:
-    """The arrays' bytes in order, each C-contiguous: equal digests, equal arrays."""
+    """The arrays' bytes in order, each C-contiguous (shapes and dtypes are not hashed)."""
     digest = hashlib.sha1()
     for a in arrays:
         digest.update(np.ascontiguousarray(a).tobytes())
