@@ -70,12 +70,15 @@ class RealtimeConfig(Strict):
         description="wall s past a reading's expected arrival that its tick still waits for it "
         "(at most half a period with `spin`); a later reading is used by the next tick",
     )
-    cpus: list[Annotated[int, Field(ge=0)]] | None = Field(
-        None,
-        min_length=1,
+    cpus: (
+        Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] | Literal["one", "any"]
+    ) = Field(
+        "one",
         description="CPUs the daemon and all its threads run on (sched_setaffinity), e.g. "
-        "[1]: the tick, its rehearsal and Zenoh's threads then share one core's caches; "
-        "none: any CPU",
+        '[1]; "one": the CPU it starts on, once real-time scheduling is granted (the '
+        "reading's Zenoh thread then finds the caches the rehearsal warmed, and at real-time "
+        'priority nothing of normal priority holds it up there; without it, any CPU); "any": '
+        "wherever the kernel puts them",
     )
     rehearse: float = Field(
         0.0006,

@@ -42,7 +42,7 @@ from collections import deque
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import zenoh
@@ -86,13 +86,33 @@ def apply_realtime(rt: RealtimeConfig) -> tuple[bool, str]:
     """Real-time scheduling and the CPUs for this thread and those it starts; (real-time
     granted, what happened)."""
     granted, note = _scheduling(rt)
-    if rt.cpus:
+    cpus = _cpus(rt.cpus, granted)
+    if cpus:
         try:
-            os.sched_setaffinity(0, rt.cpus)
+            os.sched_setaffinity(0, cpus)
         except (OSError, AttributeError) as exc:
-            return granted, f"{note}; CPUs {rt.cpus} refused ({exc}): any CPU"
-        note += f"; on CPUs {rt.cpus}"
+            return granted, f"{note}; CPUs {cpus} refused ({exc}): any CPU"
+        note += f"; on CPUs {cpus}"
     return granted, note
+
+
+def _cpus(configured: list[int] | Literal["one", "any"], granted: bool) -> list[int] | None:
+    """The CPUs to keep to (None: any): those configured; for "one", the CPU this thread is on,
+    and only at real-time priority (at normal priority a busy CPU would hold it up)."""
+    if isinstance(configured, list):
+        return configured
+    if configured == "any" or not granted:
+        return None
+    return [current_cpu()]
+
+
+def current_cpu() -> int:
+    """The CPU this thread runs on (glibc's `sched_getcpu`), else the lowest it may run on."""
+    try:
+        cpu = int(ctypes.CDLL(None).sched_getcpu())
+    except (OSError, AttributeError):
+        cpu = -1
+    return cpu if cpu >= 0 else min(os.sched_getaffinity(0))
 
 
 def _scheduling(rt: RealtimeConfig) -> tuple[bool, str]:

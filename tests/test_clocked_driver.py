@@ -256,3 +256,35 @@ assert "CPUs [4095] refused" in note and os.sched_getaffinity(0) == {cpu}, note
 """
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
+
+
+def test_one_cpu_is_the_one_it_starts_on_and_only_at_real_time_priority() -> None:
+    """The default, "one": at normal priority the daemon may run anywhere (as with "any");
+    where real-time scheduling is granted (root here, CAP_SYS_NICE on a robot) it and the
+    threads it starts keep to the CPU it was on. In a child process: the runner's CPUs stay."""
+    script = """
+import os, threading
+from sonqld.appconfig import RealtimeConfig
+from sonqld.daemon import apply_realtime, current_cpu
+allowed = os.sched_getaffinity(0)
+assert RealtimeConfig().cpus == "one"
+granted, note = apply_realtime(RealtimeConfig(policy="other"))
+assert not granted and os.sched_getaffinity(0) == allowed and "on CPUs" not in note, note
+was_on = current_cpu()
+assert was_on in allowed, (was_on, allowed)
+_, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, cpus="any"))
+assert os.sched_getaffinity(0) == allowed and "on CPUs" not in note, note
+granted, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, lock_memory=False))
+seen = []
+t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
+t.start(); t.join()
+if granted:
+    (cpu,) = os.sched_getaffinity(0)
+    assert cpu in allowed and seen == [{cpu}] and f"on CPUs [{cpu}]" in note, (note, seen)
+else:
+    assert os.sched_getaffinity(0) == allowed and seen == [allowed], (note, seen)
+print("granted" if granted else "refused")
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() in ("granted", "refused")
