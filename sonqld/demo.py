@@ -23,6 +23,7 @@ import contextlib
 import importlib.util
 import json
 import math
+import os
 import signal
 import socket
 import subprocess
@@ -256,6 +257,13 @@ def _named(out: Path, stem: str, robot: str, robots: list[str], suffix: str) -> 
     return out / (f"{stem}{suffix}" if len(robots) == 1 else f"{stem}-{robot}{suffix}")
 
 
+def machine_cpus() -> list[int]:
+    """The CPUs this process may run on, which the processes it starts inherit."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
 def run_demo(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -270,7 +278,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"sonqld demo: invalid config: {exc}", file=sys.stderr)
         return 2
     robots = robot_names(cfg.robot, args.robots)
-    configs = {r: robot_config(cfg, r, i) for i, r in enumerate(robots)}
+    shared = machine_cpus() if len(robots) > 1 else []
+    configs = {r: robot_config(cfg, r, i, shared) for i, r in enumerate(robots)}
     files = {r: _named(out, "config", r, robots, ".json") for r in robots}
     for r, c in configs.items():
         files[r].write_text(c.model_dump_json(indent=2))

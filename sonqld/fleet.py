@@ -7,6 +7,8 @@ robot 0 is the single robot's run, and fleets of neighbouring seeds share no rob
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from schemas import StreamTopic, stream_pattern
 from sonqld.appconfig import AppConfig
 
@@ -26,12 +28,18 @@ def robot_names(base: str, n: int) -> list[str]:
     return [f"{stem}{i + 1}" for i in range(n)]
 
 
-def robot_config(cfg: AppConfig, robot: str, index: int) -> AppConfig:
-    """Robot `index`'s daemon config: its name, and its own seed."""
+def robot_config(
+    cfg: AppConfig, robot: str, index: int, shared_cpus: Sequence[int] = ()
+) -> AppConfig:
+    """Robot `index`'s daemon config: its name, and its own seed. Daemons that share a machine's
+    `shared_cpus` and would each keep to the CPU they start on (`cpus = "one"`) are dealt them
+    in turn instead: started together, several would often start on the same one."""
+    realtime = cfg.daemon.realtime
+    if shared_cpus and realtime.cpus == "one":
+        realtime = realtime.model_copy(update={"cpus": [shared_cpus[index % len(shared_cpus)]]})
     seed = robot_seed(cfg.daemon.seed, index)
-    return cfg.model_copy(
-        update={"robot": robot, "daemon": cfg.daemon.model_copy(update={"seed": seed})}
-    )
+    daemon = cfg.daemon.model_copy(update={"seed": seed, "realtime": realtime})
+    return cfg.model_copy(update={"robot": robot, "daemon": daemon})
 
 
 def learner_config(cfg: AppConfig, robots: list[str]) -> AppConfig:

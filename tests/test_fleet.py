@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from contextlib import ExitStack
@@ -15,7 +16,7 @@ from test_integration import run_demo
 from plant_sim.uris.node import UrisPlant
 from sonqld import episode
 from sonqld.appconfig import AppConfig
-from sonqld.fleet import robot_seed
+from sonqld.fleet import robot_config, robot_seed
 
 DEMO = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
 
@@ -56,7 +57,14 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
         for r in robots.values():
             assert len(r["reward_curve"]["yaw"]["avg20"]) == 39
             assert {"greedy", "pd", "ratio"} <= set(r["evaluation"]["yaw"])
-    cfg = AppConfig.model_validate_json((tmp_path / "apart" / "config-uris2.json").read_text())
+    cfgs = [
+        AppConfig.model_validate_json((tmp_path / "apart" / f"config-{r}.json").read_text())
+        for r in robots
+    ]
+    machine = sorted(os.sched_getaffinity(0))  # the demo's, inherited from this test
+    dealt = [c.daemon.realtime.cpus for c in cfgs]
+    assert dealt == [[machine[i % len(machine)]] for i in range(3)], dealt  # in turn
+    cfg = cfgs[1]
     curve = apart["robots"]["uris2"]["reward_curve"]["yaw"]["avg20"]
     alone = episode.learn(cfg, UrisPlant(), robot_seed(5, 1), len(curve) + 1, sweeps=1)
     assert curve == alone.avg20["yaw"][: len(curve)]  # per robot: as if it were alone, bit for bit
@@ -66,6 +74,20 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
     assert all(n > 40 for n in seen), seen  # more than any one robot could have sent
     curves = [r["reward_curve"]["yaw"]["avg20"] for r in pooled["robots"].values()]
     assert curves[0] != curves[1] != curves[2]  # three tanks, three target motions
+
+
+def test_only_daemons_that_would_keep_to_the_cpu_they_start_on_are_dealt_cpus() -> None:
+    base = AppConfig(robot="uris1")
+    assert base.daemon.realtime.cpus == "one"
+    dealt = [robot_config(base, f"uris{i + 1}", i, [2, 5]).daemon.realtime.cpus for i in range(3)]
+    assert dealt == [[2], [5], [2]]
+    assert robot_config(base, "uris1", 0).daemon.realtime.cpus == "one"  # a robot alone
+    for chosen in ("any", [7]):
+        realtime = base.daemon.realtime.model_copy(update={"cpus": chosen})
+        cfg = base.model_copy(
+            update={"daemon": base.daemon.model_copy(update={"realtime": realtime})}
+        )
+        assert robot_config(cfg, "uris2", 1, [2, 5]).daemon.realtime.cpus == chosen
 
 
 def test_a_standby_learner_takes_over_the_stream_of_one_that_dies(
