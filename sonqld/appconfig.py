@@ -90,14 +90,6 @@ class RealtimeConfig(Strict):
         "the tick finds it in the caches (on a VM a call idle 10 ms costs ≈ 10× a warm one); "
         "0: never",
     )
-    hold: bool = Field(
-        True,
-        description="after the rehearsal, keep the CPU until the reading comes (a busy wait "
-        "that yields at every turn to any thread of its priority), so no process of normal "
-        "priority runs there in between and evicts what the rehearsal warmed; only on one CPU "
-        "at real-time priority (`cpus`), where the reading's thread runs at the next yield; "
-        "elsewhere, or off, the tick parks",
-    )
 
 
 class DaemonConfig(Strict):

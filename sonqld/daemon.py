@@ -93,8 +93,6 @@ def apply_realtime(rt: RealtimeConfig) -> tuple[bool, str]:
         except (OSError, AttributeError) as exc:
             return granted, f"{note}; CPUs {cpus} refused ({exc}): any CPU"
         note += f"; on CPUs {cpus}"
-    if rt.hold and on_one_cpu_at_real_time():
-        note += ", held from each rehearsal to its reading"
     return granted, note
 
 
@@ -106,16 +104,6 @@ def _cpus(configured: list[int] | Literal["one", "any"], granted: bool) -> list[
     if configured == "any" or not granted:
         return None
     return [current_cpu()]
-
-
-def on_one_cpu_at_real_time() -> bool:
-    """Whether this thread runs at a real-time policy and may run on one CPU only."""
-    try:
-        policy = os.sched_getscheduler(0)
-        realtime = policy in (os.SCHED_FIFO, os.SCHED_RR)
-        return realtime and len(os.sched_getaffinity(0)) == 1
-    except (AttributeError, OSError):
-        return False
 
 
 def current_cpu() -> int:
@@ -576,9 +564,7 @@ class ClockedDriver:
     command, samples, with no hand-over between threads before the command. The loop's thread
     then wakes, publishes the telemetry once the tick and its next timer are done, and
     schedules the next tick. `rehearse` before the expected arrival, the parked loop runs the
-    tick's pure work once (`Daemon.rehearse`), so that the tick finds its code and data warm;
-    with `hold`, on one CPU at real-time priority, it then keeps that CPU until the reading
-    comes, yielding at every turn, so no other process runs there and evicts them.
+    tick's pure work once (`Daemon.rehearse`), so that the tick finds its code and data warm.
     If the reading is not there when the wait ends, the loop's thread ticks on the newest one
     itself, or on none. A tick with no new reading does nothing; `stale_after` sample times
     without one is stale. A reading outside any tick's wait gets a tick of its own on the loop
@@ -591,7 +577,6 @@ class ClockedDriver:
         rt = daemon.cfg.daemon.realtime
         self.clock = TickClock(daemon.sample_period, rt.spin, rt.wait)
         self._rehearse = min(rt.rehearse, rt.spin)
-        self._hold = rt.hold and on_one_cpu_at_real_time()
         self._latest: tuple[Any, float, str] | None = None
         """Newest decoded reading (reading, arrival, source): written by Zenoh's thread."""
         self._used: tuple[Any, float, str] | None = None
@@ -665,12 +650,10 @@ class ClockedDriver:
             self._waited_from = self.clock.wake(expected)
             self._waiting = True
         rehearse_at = expected - self._rehearse if self._rehearse > 0.0 else math.inf
-        hold = False
         while self._ran is None and ((latest := self._latest) is None or latest is self._used):
             now = time.monotonic()
             if now >= rehearse_at:  # once; the lock keeps the real tick out meanwhile (a
                 rehearse_at = math.inf  # reading that comes then is ticked on right after)
-                hold = self._hold
                 with self._window:
                     if self._ran is None and self._latest is self._used:  # still nothing came
                         self.d.rehearse()
@@ -678,10 +661,7 @@ class ClockedDriver:
             remaining = min(limit, rehearse_at) - now
             if remaining <= 0:
                 break
-            if hold:
-                self._hold_cpu(now + remaining)
-            else:
-                self._arrived.wait(remaining)
+            self._arrived.wait(remaining)
             self._arrived.clear()
         with self._window:  # a tick running on Zenoh's thread ends first
             self._waiting = False
@@ -700,14 +680,6 @@ class ClockedDriver:
         if ran.decision is not None:
             self.d.loop.call_soon(self.d.publish_telemetry, ran.decision)
         return ran.start
-
-    def _hold_cpu(self, until: float) -> None:
-        """Wait for the reading without giving the CPU up to other processes: at real-time
-        priority on one CPU, the reading's Zenoh thread runs at the next yield, and takes the
-        GIL, which each yield frees."""
-        arrived = self._arrived
-        while not arrived.is_set() and time.monotonic() < until:
-            os.sched_yield()
 
     def _late_tick(self) -> None:
         """A reading that came while no tick waited (late, or early): use it now."""

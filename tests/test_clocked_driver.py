@@ -18,7 +18,6 @@ from typing import Any
 
 import pytest
 
-from sonqld import daemon as daemon_module
 from sonqld.daemon import ClockedDriver
 
 PERIOD_S = 10.0
@@ -27,7 +26,7 @@ PERIOD_S = 10.0
 
 class FakeDaemon:
     def __init__(self, loop: asyncio.AbstractEventLoop, fail: bool = False) -> None:
-        rt = SimpleNamespace(spin=0.001, wait=2.0, rehearse=0.0, hold=False)
+        rt = SimpleNamespace(spin=0.001, wait=2.0, rehearse=0.0)
         self.cfg = SimpleNamespace(daemon=SimpleNamespace(realtime=rt, stale_after=3))
         self.sample_period = PERIOD_S
         self.loop = loop
@@ -182,14 +181,10 @@ def test_no_reading_in_the_wait_is_a_tick_on_nothing(loop: asyncio.AbstractEvent
     driver.close()
 
 
-def rehearsing(
-    loop: asyncio.AbstractEventLoop, wait: float = 2.0
-) -> tuple[FakeDaemon, ClockedDriver, float]:
-    """A tick that wakes now, rehearses 0.1 s later and waits ≤ `wait` past its expected
-    reading."""
+def rehearsing(loop: asyncio.AbstractEventLoop) -> tuple[FakeDaemon, ClockedDriver, float]:
+    """A tick that wakes now, rehearses 0.1 s later and waits ≤ 2 s past its expected reading."""
     daemon = FakeDaemon(loop)
     daemon.cfg.daemon.realtime.spin = daemon.cfg.daemon.realtime.rehearse = 0.5
-    daemon.cfg.daemon.realtime.wait = wait
     driver = ClockedDriver(daemon)  # type: ignore[arg-type]
     expected = driver.clock.start(time.monotonic() + 0.6)
     return daemon, driver, expected
@@ -205,38 +200,6 @@ def test_the_tick_rehearses_shortly_before_its_reading_is_due(
     (rehearsed,) = daemon.rehearsed
     assert expected - 0.5 <= rehearsed < expected
     assert daemon.acted == [(thread.ident, "r1")]
-    driver.close()
-
-
-def test_a_tick_that_holds_its_cpu_after_the_rehearsal_still_runs_on_the_readings_thread(
-    loop: asyncio.AbstractEventLoop, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """`hold` (forced on: this runner is not at real-time priority on one CPU): the loop's
-    thread busy-waits, yielding, from the rehearsal until the reading comes."""
-    yields = []
-    monkeypatch.setattr(daemon_module.os, "sched_yield", lambda: yields.append(1))
-    daemon, driver, expected = rehearsing(loop)
-    driver._hold = True
-    thread = bring(driver, daemon, "r1", after_rehearsal=True)
-    driver._tick(expected)
-    thread.join()
-    assert daemon.rehearsed and yields
-    assert daemon.acted == [(thread.ident, "r1")]
-    driver.close()
-
-
-def test_a_held_wait_with_no_reading_ends_at_its_limit(
-    loop: asyncio.AbstractEventLoop, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    yields = []
-    monkeypatch.setattr(daemon_module.os, "sched_yield", lambda: yields.append(1))
-    daemon, driver, expected = rehearsing(loop, wait=0.05)
-    driver._hold = True
-    driver._tick(expected)
-    assert time.monotonic() >= expected + 0.05
-    assert daemon.rehearsed and yields and daemon.acted == []
-    [(_, lateness)] = daemon.ticks  # a tick with no reading, late from the wait's end
-    assert lateness >= 0.0
     driver.close()
 
 
@@ -302,12 +265,11 @@ def test_one_cpu_is_the_one_it_starts_on_and_only_at_real_time_priority() -> Non
     script = """
 import os, threading
 from sonqld.appconfig import RealtimeConfig
-from sonqld.daemon import apply_realtime, current_cpu, on_one_cpu_at_real_time
+from sonqld.daemon import apply_realtime, current_cpu
 allowed = os.sched_getaffinity(0)
 assert RealtimeConfig().cpus == "one"
 granted, note = apply_realtime(RealtimeConfig(policy="other"))
 assert not granted and os.sched_getaffinity(0) == allowed and "on CPUs" not in note, note
-assert not on_one_cpu_at_real_time()
 was_on = current_cpu()
 assert was_on in allowed, (was_on, allowed)
 _, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, cpus="any"))
@@ -316,8 +278,6 @@ granted, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, lock_me
 seen = []
 t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
 t.start(); t.join()
-assert on_one_cpu_at_real_time() == granted, note  # where the tick may hold its CPU
-assert ("held from each rehearsal" in note) == granted, note
 if granted:
     (cpu,) = os.sched_getaffinity(0)
     assert cpu in allowed and seen == [{cpu}] and f"on CPUs [{cpu}]" in note, (note, seen)
