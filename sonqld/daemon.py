@@ -35,6 +35,7 @@ import json
 import logging
 import math
 import os
+import resource
 import signal
 import threading
 import time
@@ -113,6 +114,24 @@ def current_cpu() -> int:
     except (OSError, AttributeError):
         cpu = -1
     return cpu if cpu >= 0 else min(os.sched_getaffinity(0))
+
+
+_CAP_SYS_NICE = 23
+
+
+def realtime_permitted(rt: RealtimeConfig) -> bool:
+    """Whether a process started now with `rt` would be granted real-time scheduling: Linux's
+    CAP_SYS_NICE, or an RLIMIT_RTPRIO up to its priority (what `_scheduling` then asks for)."""
+    if rt.policy == "other" or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        status = Path("/proc/self/status").read_text()
+        caps = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("CapEff")), 16)
+    except (OSError, StopIteration, ValueError):
+        caps = 0
+    limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    unlimited = limit == resource.RLIM_INFINITY
+    return bool(caps >> _CAP_SYS_NICE & 1) or unlimited or limit >= rt.priority
 
 
 def _scheduling(rt: RealtimeConfig) -> tuple[bool, str]:

@@ -56,7 +56,7 @@ from sonqld import bus, episode
 from sonqld.appconfig import CONFIG_DIR, AppConfig, ConfigError, ZenohConfig, load
 from sonqld.control import check_weights
 from sonqld.core import Layers, SONQLConfig
-from sonqld.daemon import percentiles
+from sonqld.daemon import percentiles, realtime_permitted
 from sonqld.fleet import learner_config, robot_config, robot_names, robot_seed
 
 EVAL_SAMPLES = 400
@@ -278,7 +278,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"sonqld demo: invalid config: {exc}", file=sys.stderr)
         return 2
     robots = robot_names(cfg.robot, args.robots)
-    shared = machine_cpus() if len(robots) > 1 else []
+    fleet = len(robots) > 1 and realtime_permitted(cfg.daemon.realtime)
+    shared = machine_cpus() if fleet else []  # "one" does nothing without real time
     configs = {r: robot_config(cfg, r, i, shared) for i, r in enumerate(robots)}
     files = {r: _named(out, "config", r, robots, ".json") for r in robots}
     for r, c in configs.items():

@@ -265,7 +265,7 @@ def test_one_cpu_is_the_one_it_starts_on_and_only_at_real_time_priority() -> Non
     script = """
 import os, threading
 from sonqld.appconfig import RealtimeConfig
-from sonqld.daemon import apply_realtime, current_cpu
+from sonqld.daemon import apply_realtime, current_cpu, realtime_permitted
 allowed = os.sched_getaffinity(0)
 assert RealtimeConfig().cpus == "one"
 granted, note = apply_realtime(RealtimeConfig(policy="other"))
@@ -274,7 +274,9 @@ was_on = current_cpu()
 assert was_on in allowed, (was_on, allowed)
 _, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, cpus="any"))
 assert os.sched_getaffinity(0) == allowed and "on CPUs" not in note, note
+permitted = realtime_permitted(RealtimeConfig(policy="fifo", priority=1))
 granted, note = apply_realtime(RealtimeConfig(policy="fifo", priority=1, lock_memory=False))
+assert permitted == granted, note  # the demo's forecast (`realtime_permitted`) holds
 seen = []
 t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
 t.start(); t.join()

@@ -16,6 +16,7 @@ from test_integration import run_demo
 from plant_sim.uris.node import UrisPlant
 from sonqld import episode
 from sonqld.appconfig import AppConfig
+from sonqld.daemon import realtime_permitted
 from sonqld.fleet import robot_config, robot_seed
 
 DEMO = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
@@ -63,7 +64,10 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
     ]
     machine = sorted(os.sched_getaffinity(0))  # the demo's, inherited from this test
     dealt = [c.daemon.realtime.cpus for c in cfgs]
-    assert dealt == [[machine[i % len(machine)]] for i in range(3)], dealt  # in turn
+    if realtime_permitted(cfgs[0].daemon.realtime):
+        assert dealt == [[machine[i % len(machine)]] for i in range(3)], dealt  # in turn
+    else:  # "one" does nothing at normal priority: nor does the demo deal CPUs
+        assert dealt == ["one"] * 3, dealt
     cfg = cfgs[1]
     curve = apart["robots"]["uris2"]["reward_curve"]["yaw"]["avg20"]
     alone = episode.learn(cfg, UrisPlant(), robot_seed(5, 1), len(curve) + 1, sweeps=1)
