@@ -9,10 +9,7 @@ process with each robot in its own tank and its own seed; `--shared` pools their
 The demo's own session is the hub: it listens on a free loopback port and every process
 connects to it (gossip scouting then links them directly). It starts the learner and the
 daemon, waits for their liveliness tokens, starts the plant (so simulated time starts when the
-controller is ready), and the `sonqld dashboard` recorder when that subcommand exists. Where
-the daemons will be granted real-time scheduling, it deals them the machine's CPUs in turn and
-runs the learner and the dashboard on the CPUs left over, if any: their work would otherwise
-evict a daemon's code and data from its core between ticks (docs/results-realtime.md). It
+controller is ready), and the `sonqld dashboard` recorder when that subcommand exists. It
 follows the telemetry and learner stats, shows progress, stops everything after the requested
 number of ticks, scores the weights trained on each robot's last sample greedily against the
 PD reference on the same target motion (same plant seed), and writes `summary.json`. In
@@ -33,7 +30,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,7 +57,7 @@ from sonqld.appconfig import CONFIG_DIR, AppConfig, ConfigError, ZenohConfig, lo
 from sonqld.control import check_weights
 from sonqld.core import Layers, SONQLConfig
 from sonqld.daemon import percentiles, realtime_permitted
-from sonqld.fleet import cpus_apart, learner_config, robot_config, robot_names, robot_seed
+from sonqld.fleet import learner_config, robot_config, robot_names, robot_seed
 
 EVAL_SAMPLES = 400
 EVAL_EPISODES = 10_000
@@ -230,15 +226,10 @@ def demo_config(args: argparse.Namespace, endpoint: str) -> AppConfig:
     )
 
 
-def _spawn(
-    stack: ExitStack, argv: list[str], log: Path, cpus: Sequence[int] = ()
-) -> subprocess.Popen[bytes]:
-    """Start a child with its output in `log`, on `cpus` (empty: any); on exit SIGTERM it,
-    then SIGKILL if it lingers."""
+def _spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+    """Start a child with its output in `log`; on exit SIGTERM it, then SIGKILL if it lingers."""
     out = stack.enter_context(log.open("wb"))
     proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
-    if cpus:
-        keep_to(proc.pid, cpus)
 
     def stop() -> None:
         if proc.poll() is None:
@@ -266,19 +257,6 @@ def _named(out: Path, stem: str, robot: str, robots: list[str], suffix: str) -> 
     return out / (f"{stem}{suffix}" if len(robots) == 1 else f"{stem}-{robot}{suffix}")
 
 
-def keep_to(pid: int, cpus: Sequence[int]) -> None:
-    """Every thread of process `pid` on `cpus`; the threads they start inherit them. Called
-    as soon as a child has started, while its interpreter has one thread (Linux only: where
-    the OS cannot, the child runs on any CPU)."""
-    try:
-        tasks = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
-    except OSError:
-        tasks = [pid]
-    for tid in tasks:  # a task gone already: its process's exit is reported; not Linux: any
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setaffinity(tid, cpus)
-
-
 def machine_cpus() -> list[int]:
     """The CPUs this process may run on, which the processes it starts inherit."""
     if hasattr(os, "sched_getaffinity"):
@@ -300,17 +278,14 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"sonqld demo: invalid config: {exc}", file=sys.stderr)
         return 2
     robots = robot_names(cfg.robot, args.robots)
-    machine = machine_cpus()  # dealt only where real time will be granted: without it "one"
-    shared = machine if realtime_permitted(cfg.daemon.realtime) else []  # does nothing either
+    fleet = len(robots) > 1 and realtime_permitted(cfg.daemon.realtime)
+    shared = machine_cpus() if fleet else []  # "one" does nothing without real time
     configs = {r: robot_config(cfg, r, i, shared) for i, r in enumerate(robots)}
-    apart = cpus_apart(machine, configs.values())  # the learner's and the dashboard's
     files = {r: _named(out, "config", r, robots, ".json") for r in robots}
     for r, c in configs.items():
         files[r].write_text(c.model_dump_json(indent=2))
-    learner_file = files[robots[0]]  # a robot alone: the learner reads its daemon's file
-    if len(robots) > 1:
-        learner_file = out / "learner.json"
-        learner_file.write_text(learner_config(cfg, robots).model_dump_json(indent=2))
+    learner_file = files[robots[0]] if len(robots) == 1 else out / "learner.json"
+    learner_file.write_text(learner_config(cfg, robots).model_dump_json(indent=2))
     ticks = args.ticks or round(args.sim_minutes * 60.0 / cfg.sample_time)
     progress = Progress(last_tick=ticks - 1)
     sonqld = [sys.executable, "-m", "sonqld.cli"]
@@ -350,10 +325,9 @@ def run_demo(args: argparse.Namespace) -> int:
                 stack,
                 [*sonqld, "dashboard", "--robot", watched, "--connect", endpoint, *record],
                 out / "dashboard.log",
-                apart,
             )
         learner = _spawn(
-            stack, [*sonqld, "learn", "--config", str(learner_file)], out / "learner.log", apart
+            stack, [*sonqld, "learn", "--config", str(learner_file)], out / "learner.log"
         )
         daemons = {}
         for r in robots:

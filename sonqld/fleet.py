@@ -7,7 +7,7 @@ robot 0 is the single robot's run, and fleets of neighbouring seeds share no rob
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 from schemas import StreamTopic, stream_pattern
 from sonqld.appconfig import AppConfig
@@ -31,29 +31,15 @@ def robot_names(base: str, n: int) -> list[str]:
 def robot_config(
     cfg: AppConfig, robot: str, index: int, shared_cpus: Sequence[int] = ()
 ) -> AppConfig:
-    """Robot `index`'s daemon config: its name, and its own seed. Daemons on a machine's
-    `shared_cpus` that would each keep to the CPU they start on (`cpus = "one"`) are dealt
-    them in turn instead: started together, several would often start on the same one, and
-    a CPU known beforehand can be kept free of the rest (`cpus_apart`)."""
+    """Robot `index`'s daemon config: its name, and its own seed. Daemons that share a machine's
+    `shared_cpus` and would each keep to the CPU they start on (`cpus = "one"`) are dealt them
+    in turn instead: started together, several would often start on the same one."""
     realtime = cfg.daemon.realtime
     if shared_cpus and realtime.cpus == "one":
         realtime = realtime.model_copy(update={"cpus": [shared_cpus[index % len(shared_cpus)]]})
     seed = robot_seed(cfg.daemon.seed, index)
     daemon = cfg.daemon.model_copy(update={"seed": seed, "realtime": realtime})
     return cfg.model_copy(update={"robot": robot, "daemon": daemon})
-
-
-def cpus_apart(machine: Sequence[int], daemons: Iterable[AppConfig]) -> list[int]:
-    """The CPUs of `machine` that no daemon keeps to: where the learner (and the dashboard)
-    should run, so that their work does not evict a daemon's code and data from its core
-    between two ticks. None where a daemon may run on any CPU, or where none is left."""
-    kept: set[int] = set()
-    for cfg in daemons:
-        cpus = cfg.daemon.realtime.cpus
-        if not isinstance(cpus, list):  # "any", or "one" decided at start: not known here
-            return []
-        kept.update(cpus)
-    return [c for c in machine if c not in kept]
 
 
 def learner_config(cfg: AppConfig, robots: list[str]) -> AppConfig:

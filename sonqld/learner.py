@@ -714,13 +714,11 @@ def serve(cfg: AppConfig, reload: Callable[[], AppConfig] | None = None) -> int:
         )
         warm_kernels(cfg)
         mode = cfg.learner.sweeps_per_sample
-        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "any"
         log.info(
-            "learner up on %s (%s, %s, on CPUs %s)",
+            "learner up on %s (%s, %s)",
             learner.pattern(),
             "free-running" if mode is None else f"{mode} sweeps per sample",
             cfg.learner.device,
-            cpus,
         )
         where = f"checkpoints in {directory}" if directory else "no checkpoints"
         notify(ready=True, status=f"learning {pattern} ({where})")

@@ -17,7 +17,7 @@ from plant_sim.uris.node import UrisPlant
 from sonqld import episode
 from sonqld.appconfig import AppConfig
 from sonqld.daemon import realtime_permitted
-from sonqld.fleet import cpus_apart, robot_config, robot_seed
+from sonqld.fleet import robot_config, robot_seed
 
 DEMO = [sys.executable, "-m", "sonqld.cli", "demo", "--dof", "yaw", "--no-dashboard"]
 
@@ -29,33 +29,13 @@ def demo(out: Path, *args: str) -> dict[str, Any]:
     return summary
 
 
-def placed(out: Path, robots: list[str]) -> list[AppConfig]:
-    """The daemons' configs of a demo in `out`, checked against where its processes ran: where
-    real time will be granted, each daemon dealt a CPU in turn and the learner on those left
-    (on any where none is), as the learner saw it; else no CPU dealt and the learner on any."""
-    names = ["config.json"] if len(robots) == 1 else [f"config-{r}.json" for r in robots]
-    cfgs = [AppConfig.model_validate_json((out / n).read_text()) for n in names]
-    machine = sorted(os.sched_getaffinity(0))  # the demo's, inherited from this test
-    dealt = [c.daemon.realtime.cpus for c in cfgs]
-    if realtime_permitted(cfgs[0].daemon.realtime):
-        assert dealt == [[machine[i % len(machine)]] for i in range(len(robots))], dealt
-        learner = machine[len(robots) :] or machine
-    else:  # "one" does nothing at normal priority: nor does the demo deal CPUs
-        assert dealt == ["one"] * len(robots), dealt
-        learner = machine
-    assert f"on CPUs {learner})" in (out / "learner.log").read_text()
-    return cfgs
-
-
 def test_a_lock_step_demo_writes_the_same_summary_twice(tmp_path: Path) -> None:
     """The evaluated weights are those trained on the last sample, not whichever the demo
-    held when it noticed the end: two runs agree on everything but the machine's share. The
-    learner runs on the CPUs the daemon does not keep to."""
+    held when it noticed the end: two runs agree on everything but the machine's share."""
     runs = [
         demo(tmp_path / f"run{i}", "--lock-step", "2", "--ticks", "80", "--seed", "107")
         for i in (0, 1)
     ]
-    placed(tmp_path / "run0", ["uris1"])
     for r in runs:
         del r["run"]
     assert runs[0] == runs[1]
@@ -78,7 +58,17 @@ def test_a_fleet_learns_per_robot_or_pooled(tmp_path: Path) -> None:
         for r in robots.values():
             assert len(r["reward_curve"]["yaw"]["avg20"]) == 39
             assert {"greedy", "pd", "ratio"} <= set(r["evaluation"]["yaw"])
-    cfg = placed(tmp_path / "apart", list(robots))[1]
+    cfgs = [
+        AppConfig.model_validate_json((tmp_path / "apart" / f"config-{r}.json").read_text())
+        for r in robots
+    ]
+    machine = sorted(os.sched_getaffinity(0))  # the demo's, inherited from this test
+    dealt = [c.daemon.realtime.cpus for c in cfgs]
+    if realtime_permitted(cfgs[0].daemon.realtime):
+        assert dealt == [[machine[i % len(machine)]] for i in range(3)], dealt  # in turn
+    else:  # "one" does nothing at normal priority: nor does the demo deal CPUs
+        assert dealt == ["one"] * 3, dealt
+    cfg = cfgs[1]
     curve = apart["robots"]["uris2"]["reward_curve"]["yaw"]["avg20"]
     alone = episode.learn(cfg, UrisPlant(), robot_seed(5, 1), len(curve) + 1, sweeps=1)
     assert curve == alone.avg20["yaw"][: len(curve)]  # per robot: as if it were alone, bit for bit
@@ -102,19 +92,6 @@ def test_only_daemons_that_would_keep_to_the_cpu_they_start_on_are_dealt_cpus() 
             update={"daemon": base.daemon.model_copy(update={"realtime": realtime})}
         )
         assert robot_config(cfg, "uris2", 1, [2, 5]).daemon.realtime.cpus == chosen
-
-
-def test_the_cpus_apart_are_those_no_daemon_keeps_to() -> None:
-    base = AppConfig(robot="uris1")
-    one = [robot_config(base, f"uris{i + 1}", i, [0, 1, 2]) for i in range(2)]
-    assert cpus_apart([0, 1, 2], one) == [2]
-    assert cpus_apart([0, 1], one) == []  # none left: the learner runs anywhere
-    assert cpus_apart([0, 1, 2], [*one, base]) == []  # a daemon on whichever CPU it starts on
-    realtime = base.daemon.realtime.model_copy(update={"cpus": "any"})
-    anywhere = base.model_copy(
-        update={"daemon": base.daemon.model_copy(update={"realtime": realtime})}
-    )
-    assert cpus_apart([0, 1, 2], [anywhere]) == []
 
 
 def test_a_standby_learner_takes_over_the_stream_of_one_that_dies(
