@@ -138,6 +138,9 @@ class Gate:
     def __init__(self, follower: Follower) -> None:
         self.follower = follower
         self._held: dict[str, deque[tuple[float, Callable[[], None], Callable[[], None]]]] = {}
+        self._releasing: set[str] = set()
+        """Sources whose token came and whose held messages `up` is handing on: until it is
+        done, their newer messages queue behind them (Zenoh delivers on several threads)."""
         self._lock = threading.Lock()
 
     def offer(
@@ -150,14 +153,23 @@ class Gate:
         """`deliver(new_source)` now, later (the token came), or never (`refuse` instead)."""
         admitted, new = self.follower.admit(source, now)
         if admitted:
+            with self._lock:
+                behind = self._held.get(source) if source in self._releasing else None
+                if behind is not None:  # what outran the token goes first
+                    behind.append((now, lambda: deliver(new), refuse))
+                    return
             deliver(new)
             return
         if not self.follower.need_token or self.follower.has_token(source):
             refuse()
             return
 
-        def offer_again() -> None:
-            self.offer(source, time.monotonic(), deliver, refuse)
+        def offer_again() -> None:  # once its token is there (`up`)
+            admitted, new = self.follower.admit(source, time.monotonic())
+            if admitted:
+                deliver(new)
+            else:
+                refuse()
 
         # where its token will not make it followed, only the verdict waits
         retry = offer_again if self.follower.would_follow(source) else refuse
@@ -168,7 +180,7 @@ class Gate:
             if not came and held is None and len(self._held) >= HOLD_SOURCES:
                 refuse()
                 return
-            if not came:
+            if not came or source in self._releasing:  # in turn, behind what came before
                 if held is None:
                     held = self._held[source] = deque(maxlen=HOLD_MAX)
                 if len(held) == HOLD_MAX:
@@ -178,10 +190,19 @@ class Gate:
         retry()
 
     def up(self, source: str, token: str) -> None:
-        self.follower.up(source, token)
+        """The token of `source` came: what it held goes on in order, before anything newer."""
         with self._lock:
-            held = self._held.pop(source, deque())
-        for _, retry, _ in held:
+            if source in self._held:
+                self._releasing.add(source)
+        self.follower.up(source, token)
+        while True:
+            with self._lock:
+                held = self._held.get(source)
+                if not held:
+                    self._held.pop(source, None)
+                    self._releasing.discard(source)
+                    return
+                _, retry, _ = held.popleft()
             retry()
 
     def gone(self, source: str, token: str) -> None:
@@ -194,6 +215,8 @@ class Gate:
 
     def _expire(self, now: float) -> None:
         for source in list(self._held):
+            if source in self._releasing:  # its token came: nothing of it is refused for age
+                continue
             held = self._held[source]
             while held and now - held[0][0] > HOLD_S:
                 held.popleft()[2]()

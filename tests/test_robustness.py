@@ -7,6 +7,7 @@ numbers never escaping a sweep, and one followed identity per stream (`sonqld.id
 from __future__ import annotations
 
 import math
+import threading
 from types import SimpleNamespace
 from typing import Any
 
@@ -291,6 +292,34 @@ def test_a_spec_asking_for_an_absurd_network_is_refused() -> None:
     spec = sonql_config("yaw").model_dump() | {"hidden": (2**31,)}
     with pytest.raises(ValueError, match="hidden layer widths must be 1 to 1024"):
         SONQLConfig.model_validate(spec)
+
+
+def test_a_gate_hands_on_what_it_held_before_what_comes_after_the_token() -> None:
+    """The token and the data come on different Zenoh threads: a sample that comes while the
+    token's thread is still handing on the held ones waits its turn (a learner would otherwise
+    count the held ones as a gap and drop them as replayed)."""
+    from sonqld.identity import Gate
+
+    gate = Gate(Follower(need_token=True))
+    got: list[str] = []
+    handing_on, go_on = threading.Event(), threading.Event()
+
+    def first(new: bool) -> None:  # the token's thread stops inside the first held sample
+        got.append("held 0")
+        handing_on.set()
+        assert go_on.wait(5.0)
+
+    gate.offer("daemon", 0.0, first, lambda: got.append("refused"))
+    gate.offer("daemon", 0.1, lambda new: got.append("held 1"), lambda: got.append("refused"))
+    up = threading.Thread(target=gate.up, args=("daemon", token("daemon")))
+    up.start()
+    assert handing_on.wait(5.0)
+    gate.offer("daemon", 0.2, lambda new: got.append("live 2"), lambda: got.append("refused"))
+    go_on.set()
+    up.join(5.0)
+    assert got == ["held 0", "held 1", "live 2"]
+    gate.offer("daemon", 0.3, lambda new: got.append("live 3"), lambda: got.append("refused"))
+    assert got[-1] == "live 3"  # handed on: the next one goes straight through
 
 
 def test_a_gate_holds_what_outran_its_publishers_token_and_refuses_the_rest() -> None:
