@@ -122,6 +122,10 @@ HOLD_SOURCES = 64
 """Token-less sources held for at once; a message of one more is refused at once."""
 
 
+Held = deque[tuple[float, Callable[[], None], Callable[[], None]]]
+"""Messages waiting at a `Gate`, oldest first: (when it came, go on, refuse)."""
+
+
 class Gate:
     """A `Follower` that holds what outran its publisher's token instead of refusing it.
 
@@ -137,7 +141,7 @@ class Gate:
 
     def __init__(self, follower: Follower) -> None:
         self.follower = follower
-        self._held: dict[str, deque[tuple[float, Callable[[], None], Callable[[], None]]]] = {}
+        self._held: dict[str, Held] = {}
         self._releasing: set[str] = set()
         """Sources whose token came and whose held messages `up` is handing on: until it is
         done, their newer messages queue behind them (Zenoh delivers on several threads)."""
@@ -156,7 +160,7 @@ class Gate:
             with self._lock:
                 behind = self._held.get(source) if source in self._releasing else None
                 if behind is not None:  # what outran the token goes first
-                    behind.append((now, lambda: deliver(new), refuse))
+                    _queue(behind, now, lambda: deliver(new), refuse)
                     return
             deliver(new)
             return
@@ -183,9 +187,7 @@ class Gate:
             if not came or source in self._releasing:  # in turn, behind what came before
                 if held is None:
                     held = self._held[source] = deque(maxlen=HOLD_MAX)
-                if len(held) == HOLD_MAX:
-                    held[0][2]()
-                held.append((now, retry, refuse))
+                _queue(held, now, retry, refuse)
                 return
         retry()
 
@@ -222,6 +224,13 @@ class Gate:
                 held.popleft()[2]()
             if not held:
                 del self._held[source]
+
+
+def _queue(held: Held, now: float, go_on: Callable[[], None], refuse: Callable[[], None]) -> None:
+    """Hold a message in turn; a full queue refuses its oldest first."""
+    if len(held) == HOLD_MAX:
+        held[0][2]()
+    held.append((now, go_on, refuse))
 
 
 TokenCallback = Callable[[str, str, str, bool], None]
