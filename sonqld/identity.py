@@ -157,11 +157,12 @@ class Gate:
         """`deliver(new_source)` now, later (the token came), or never (`refuse` instead)."""
         admitted, new = self.follower.admit(source, now)
         if admitted:
-            with self._lock:
-                behind = self._held.get(source) if source in self._releasing else None
-                if behind is not None:  # what outran the token goes first
-                    _queue(behind, now, lambda: deliver(new), refuse)
-                    return
+            if self._releasing:  # rare; set before the token that admits this source is known
+                with self._lock:
+                    behind = self._held.get(source) if source in self._releasing else None
+                    if behind is not None:  # what outran the token goes first
+                        _queue(behind, now, lambda: deliver(new), refuse)
+                        return
             deliver(new)
             return
         if not self.follower.need_token or self.follower.has_token(source):
